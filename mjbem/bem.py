@@ -1,0 +1,566 @@
+"""Boundary element method for isotropic linear elastostatics, and the precomputed compliance.
+
+Discretisation
+--------------
+Vertex collocation with linear triangles: the displacement is continuous and linear over each
+face; the traction is linear over each face with one nodal value per vertex, except on the edge
+of the held region, where the traction is discontinuous (the clamp reaction is singular there).
+A fixed vertex that touches both held faces (all three vertices fixed) and free faces carries
+two traction values: the unknown reaction on the held side, and a prescribed value on the free
+side (zero for the compliance, whose loads are forces on free vertices). Without this split the
+reaction is smeared over the free faces along the clamp edge, which roughly doubles the error
+there (see ``shared/DESIGN.md``).
+
+Collocating the Somigliana identity at every vertex ``i`` gives ``H u = G t`` with
+
+- ``G[i, j] = integral u*(x_i, y) phi_j(y) dGamma`` and ``H[i, j] = integral p*(x_i, y) phi_j(y)``
+  (the paper's eqs. 8 and 9 swap ``u*`` and ``p*``), for linear shape functions ``phi_j``;
+- far pairs with the 7-point rule (degree 5), pairs closer than ``NEAR_DISTANCE`` face sizes by
+  uniform subdivision of the face, the faces around ``x_i`` by a Duffy transform (``u*`` is
+  weakly singular; ``p* phi_j`` for ``j != i`` is too, because ``dr/dn = 0`` on a flat face);
+- the diagonal blocks ``H[i, i]``, free term ``c_i`` included, from the rigid-body identity
+  ``sum_j H[i, j] = 0``, which holds at edges and corners as well as on smooth points.
+
+The kernels are assembled for a unit shear modulus; the displacements scale with ``1 / mu``.
+
+Mixed problem (James & Pai, ArtDefo): fixed vertices have prescribed displacement and unknown
+traction, free vertices prescribed traction and unknown displacement. Reordering the columns
+gives ``A x = b`` with ``A[:, j] = H[:, j]`` for free and ``-G[:, j]`` for fixed ``j``.
+
+Compliance
+----------
+``Xi`` maps nodal forces on free vertices to free-vertex displacements: forces become tractions
+through the lumped boundary areas ``a_j = integral phi_j`` (so ``integral t = sum f`` exactly), and
+``Xi = (A^-1 G)_{free, free} diag(1 / a)``. It is stored for ``E = 1 Pa`` in float32, transposed,
+so that the three rows of a loaded vertex are contiguous and the runtime product reads only the
+rows of the vertices that carry force.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import scipy.linalg
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from . import integrals, quadrature
+from .kelvin import shear_modulus
+
+__all__ = ["solve_mixed", "Compliance", "assemble", "METHOD_VERSION"]
+
+#: Bumped whenever the discretisation changes: part of the cache key of precomputed operators.
+METHOD_VERSION = "vertex-collocation-linear-split-edge/1"
+
+#: A face is "near" a collocation point closer than this many face diameters: subdivided there.
+#: The 7-point rule's error on a face at distance d of diameter h is about (h / d)^6 relative;
+#: at d = 2 h that is ~1e-4 of a near entry, and the entries that matter most are nearer.
+NEAR_DISTANCE = 2.0
+#: Each level of uniform subdivision halves the sub-faces; a sub-face of diameter h / 2^L sees the
+#: point at distance d >= SUBDIVISION_TARGET * h / 2^L.
+SUBDIVISION_TARGET = 4.0
+#: Cap on subdivision levels (7 * 4^6 = 28672 points on the nearest faces of needle meshes).
+MAX_LEVEL = 6
+#: Gauss-Legendre order per direction of the Duffy rule on the faces around a collocation point.
+DUFFY_ORDER = 8
+#: Collocation points per chunk of the far-field assembly (memory ~ 18 * 8 B * Q * chunk).
+CHUNK_BYTES = 96e6
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry and traction nodes
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _Surface:
+    vertices: np.ndarray  # (n, 3)
+    faces: np.ndarray  # (f, 3)
+    normals: np.ndarray  # (f, 3) unit outward
+    areas: np.ndarray  # (f,)
+    diameters: np.ndarray  # (f,) longest edge
+
+    @classmethod
+    def of(cls, vertices, faces):
+        tri = vertices[faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        twice_area = np.linalg.norm(cross, axis=1)
+        edges = tri - np.roll(tri, -1, axis=1)
+        return cls(
+            vertices=vertices,
+            faces=faces,
+            normals=cross / twice_area[:, None],
+            areas=twice_area / 2,
+            diameters=np.linalg.norm(edges, axis=2).max(axis=1),
+        )
+
+    @property
+    def n(self) -> int:
+        return len(self.vertices)
+
+
+def traction_nodes(faces: np.ndarray, fixed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Traction node of every face corner, with the traction split at the held region's edge.
+
+    Parameters
+    ----------
+    faces : (f, 3) int
+    fixed : (n,) bool
+
+    Returns
+    -------
+    corner_node : (f, 3) int
+        Node of each corner: the vertex itself, or ``n + e`` for the free-side value of edge
+        vertex ``edge[e]`` on a face that is not held (not all three vertices fixed).
+    edge : (m,) int
+        Fixed vertices that carry a second, free-side traction value.
+    """
+    n = len(fixed)
+    held_face = fixed[faces].all(axis=1)
+    touches_held = np.zeros(n, bool)
+    touches_held[faces[held_face].ravel()] = True
+    # Free-side corners: fixed vertex, face not held, vertex has held faces to carry its reaction.
+    # A fixed vertex without any held face (an isolated pin) keeps one traction on all its faces.
+    split = fixed[faces] & ~held_face[:, None] & touches_held[faces]
+    edge = np.unique(faces[split])
+    corner_node = faces.copy()
+    corner_node[split] = n + np.searchsorted(edge, faces[split])
+    return corner_node, edge
+
+
+def lumped_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``a_j = integral phi_j dGamma``: a third of the area of the faces around each vertex (m^2)."""
+    areas = _Surface.of(vertices, faces).areas
+    return np.bincount(faces.ravel(), np.repeat(areas / 3, 3), minlength=len(vertices))
+
+
+# --------------------------------------------------------------------------------------------
+# Assembly
+# --------------------------------------------------------------------------------------------
+
+
+def assemble(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    poisson_ratio: float,
+    corner_node: np.ndarray | None = None,
+    progress=None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The BEM matrices ``H`` and ``G`` for a unit shear modulus.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Closed, outward-oriented surface (m); assumed validated.
+    faces : (f, 3) int
+    poisson_ratio : float
+    corner_node : (f, 3) int, optional
+        Traction node of each face corner (:func:`traction_nodes`); default the corner's vertex.
+    progress : callable(k), optional
+        Called with the number of collocation points done, as assembly proceeds.
+
+    Returns
+    -------
+    H : (3 n, 3 n) float
+        Traction-kernel matrix acting on vertex displacements, diagonal blocks from the
+        rigid-body identity. Row ``3 i + l``: collocation point ``i``, force direction ``l``.
+    G : (3 m, 3 m') float
+        Displacement-kernel matrix acting on nodal tractions (``m' = corner_node.max() + 1``),
+        for ``mu = 1 Pa`` (m).
+    """
+    surface = _Surface.of(vertices, faces)
+    if corner_node is None:
+        corner_node = faces
+    n_nodes = int(corner_node.max()) + 1
+    n = surface.n
+    H = np.zeros((3 * n, 3 * n))
+    G = np.zeros((3 * n, 3 * n_nodes))
+    near = _near_pairs(surface)
+    _assemble_far(surface, corner_node, poisson_ratio, near, H, G, progress)
+    _add_near(surface, corner_node, poisson_ratio, near, H, G)
+    _add_singular(surface, corner_node, poisson_ratio, H, G)
+    _rigid_body_diagonal(H)
+    return H, G
+
+
+def _assemble_far(surface, corner_node, nu, near, H, G, progress):
+    """Every (collocation point, face) pair with the 7-point rule, except the near and singular
+    pairs, which :func:`_add_near` and :func:`_add_singular` integrate."""
+    points, weights = quadrature.dunavant7()
+    faces, n = surface.faces, surface.n
+    y = np.einsum("qa,fak->fqk", points, surface.vertices[faces])
+    w = surface.areas[:, None, None] * weights[None, :, None] * points[None, :, :]
+    skip_point = np.concatenate([near[0], faces.ravel()])
+    skip_face = np.concatenate([near[1], np.repeat(np.arange(len(faces)), 3)])
+    order = np.argsort(skip_point, kind="stable")
+    skip_ptr = np.searchsorted(skip_point[order], np.arange(n + 1))
+    skip_face = skip_face[order]
+    # Rows in blocks, so that progress can be shown; each block runs in parallel.
+    block = max(1, n // 20)
+    for start in range(0, n, block):
+        stop = min(n, start + block)
+        integrals.far_field(
+            surface.vertices[start:stop], faces, corner_node, surface.normals, y, w, nu,
+            skip_ptr[start : stop + 1] - skip_ptr[start],
+            skip_face[skip_ptr[start] : skip_ptr[stop]],
+            H[3 * start : 3 * stop], G[3 * start : 3 * stop],
+        )
+        if progress is not None:
+            progress(stop - start)
+
+
+def _near_pairs(surface):
+    """(point, face) pairs closer than ``NEAR_DISTANCE`` face diameters, the point not on the face.
+
+    Returns
+    -------
+    point, face : (p,) int
+    distance : (p,) float
+        Distance from the point to the (flat) face (m).
+    """
+    faces, vertices = surface.faces, surface.vertices
+    centroid = vertices[faces].mean(axis=1)
+    radius = np.linalg.norm(vertices[faces] - centroid[:, None], axis=2).max(axis=1)
+    tree = cKDTree(vertices)
+    candidates = tree.query_ball_point(centroid, NEAR_DISTANCE * surface.diameters + radius)
+    counts = np.fromiter((len(c) for c in candidates), int, len(candidates))
+    face = np.repeat(np.arange(len(faces)), counts)
+    point = np.fromiter((i for c in candidates for i in c), int, counts.sum())
+    keep = (faces[face] != point[:, None]).all(axis=1)
+    face, point = face[keep], point[keep]
+    distance = _point_triangle_distance(vertices[point], vertices[faces[face]])
+    keep = distance < NEAR_DISTANCE * surface.diameters[face]
+    return point[keep], face[keep], distance[keep]
+
+
+def _point_triangle_distance(p, tri):
+    """Euclidean distance from points ``p`` (m, 3) to triangles ``tri`` (m, 3, 3)."""
+    import trimesh
+
+    closest = trimesh.triangles.closest_point(tri, p)
+    return np.linalg.norm(closest - p, axis=1)
+
+
+def _add_near(surface, corner_node, nu, near, H, G):
+    """Near pairs by uniform subdivision, grouped by level."""
+    point, face, distance = near
+    ratio = surface.diameters[face] / np.maximum(distance, 1e-300)
+    level = np.clip(np.ceil(np.log2(SUBDIVISION_TARGET * ratio / NEAR_DISTANCE)), 1, MAX_LEVEL)
+    for L in np.unique(level).astype(int):
+        sel = level == L
+        bary, weights = quadrature.subdivided(L)
+        _integrate_pairs(surface, corner_node, nu, point[sel], face[sel], bary, weights, H, G)
+
+
+def _add_singular(surface, corner_node, nu, H, G):
+    """The faces around each collocation point, with the Duffy rule at that corner."""
+    faces = surface.faces
+    face = np.repeat(np.arange(len(faces)), 3)
+    corner = np.tile(np.arange(3), len(faces))
+    point = faces.ravel()
+    bary, weights = quadrature.duffy(DUFFY_ORDER)
+    _integrate_pairs(
+        surface, corner_node, nu, point, face, bary, weights, H, G, singular_corner=corner
+    )
+
+
+def _integrate_pairs(surface, corner_node, nu, point, face, bary, weights, H, G,
+                     singular_corner=None):
+    """Add ``integral K phi_a`` over ``face`` seen from ``point`` for each pair to H and G.
+
+    With ``singular_corner``, the rule's first barycentric coordinate belongs to that corner of the
+    face (the collocation point); the traction kernel's contribution to that corner's own column
+    is left out (a principal value, supplied by the rigid-body identity).
+    """
+    faces = surface.faces[face]
+    nodes = corner_node[face]
+    if singular_corner is not None:
+        faces = quadrature.rotate_to_corner(faces, singular_corner)
+        nodes = quadrature.rotate_to_corner(nodes, singular_corner)
+    integrals.pair_integrals(
+        surface.vertices, faces, nodes, surface.normals, surface.areas, point, face,
+        bary, weights, nu, singular_corner is not None, H, G,
+    )
+
+
+def _rigid_body_diagonal(H):
+    """``H[i, i] = -sum_{j != i} H[i, j]``: a rigid translation produces no traction."""
+    n = H.shape[0] // 3
+    blocks = H.reshape(n, 3, n, 3)
+    idx = np.arange(n)
+    blocks[idx, :, idx, :] = 0.0
+    blocks[idx, :, idx, :] = -blocks.sum(axis=2)
+
+
+# --------------------------------------------------------------------------------------------
+# Mixed boundary value problem
+# --------------------------------------------------------------------------------------------
+
+
+def _validated(vertices, faces, fixed, young_modulus, poisson_ratio):
+    from .meshcheck import check_fixed, check_material, check_surface
+
+    vertices, faces = check_surface(vertices, faces)
+    young_modulus, poisson_ratio = check_material(young_modulus, poisson_ratio)
+    fixed = check_fixed(fixed, len(vertices))
+    return vertices, faces, fixed, young_modulus, poisson_ratio
+
+
+def _mixed_matrix(H, G, fixed):
+    """``A[:, j] = H[:, j]`` for free vertices, ``-G[:, j]`` for fixed ones (3 n, 3 n)."""
+    n = len(fixed)
+    dof_fixed = np.repeat(fixed, 3)
+    A = H.copy()
+    A[:, dof_fixed] = -G[:, : 3 * n][:, dof_fixed]
+    return A
+
+
+def solve_mixed(vertices, faces, fixed, u_fixed, t_free, young_modulus, poisson_ratio):
+    """Solve the mixed elastostatic boundary value problem on a closed surface.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Closed, manifold, outward-oriented surface (m).
+    faces : (f, 3) int
+    fixed : (n,) bool
+        Vertices with prescribed displacement; at least one, not all.
+    u_fixed : (n, 3) float
+        Prescribed displacement (m); only the fixed rows are read.
+    t_free : (n, 3) float
+        Prescribed nodal traction (Pa), linear over each face; the free rows are read, and the
+        rows of fixed vertices on the edge of the held region (fixed vertices that also belong
+        to faces with a free vertex), where they are the traction on the free side of the edge:
+        the traction is discontinuous there, the reaction on the held side is solved for.
+        Non-finite values in those edge rows are read as zero.
+    young_modulus : float
+        Young's modulus E > 0 (Pa).
+    poisson_ratio : float
+        Poisson ratio in (-1, 0.5]; 0.5 (incompressible) included.
+
+    Returns
+    -------
+    u : (n, 3) float
+        Displacement (m): ``u_fixed`` on fixed rows, the solution on free rows.
+    t : (n, 3) float
+        Traction (Pa): the reaction (held side) on fixed rows, ``t_free`` on free rows.
+    """
+    from .meshcheck import as_points
+
+    vertices, faces, fixed, E, nu = _validated(vertices, faces, fixed, young_modulus, poisson_ratio)
+    n = len(vertices)
+    u_fixed = _rows(as_points, "u_fixed", u_fixed, n, fixed)
+    t_given = np.asarray(t_free, dtype=float)
+    t_free = _rows(as_points, "t_free", t_free, n, ~fixed)
+    corner_node, edge = traction_nodes(faces, fixed)
+    t_edge = np.nan_to_num(t_given[edge], nan=0.0, posinf=0.0, neginf=0.0)
+    H, G = assemble(vertices, faces, nu, corner_node)
+    mu = shear_modulus(E, nu)
+    # With G for mu = 1 the unknowns are u and t / mu.
+    tau = np.zeros((n + len(edge), 3))
+    tau[:n][~fixed] = t_free[~fixed] / mu
+    tau[n:] = t_edge / mu
+    u = np.where(fixed[:, None], u_fixed, 0.0)
+    rhs = G @ tau.ravel() - H @ u.ravel()
+    x = scipy.linalg.solve(_mixed_matrix(H, G, fixed), rhs, check_finite=False).reshape(n, 3)
+    u = np.where(fixed[:, None], u_fixed, x)
+    t = np.where(fixed[:, None], x * mu, t_free)
+    return u, t
+
+
+def _rows(as_points, name, array, n, rows):
+    """Validate the rows of an (n, 3) array that are read; the others may hold anything."""
+    array = np.asarray(array, dtype=float)
+    if array.shape != (n, 3):
+        raise ValueError(f"{name} must have shape ({n}, 3) (one row per vertex); got {array.shape}")
+    out = np.zeros((n, 3))
+    out[rows] = as_points(name, array[rows])
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Precomputed compliance
+# --------------------------------------------------------------------------------------------
+
+try:  # The row-gathering product y = sum_r f_r X[r]; scipy's kernel behind csr @ dense.
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # pragma: no cover - private API moved: fall back to the public one
+    _csr_matvecs = None
+
+
+class Compliance:
+    """Precomputed map from nodal forces on free vertices to displacements of the free vertices.
+
+    Built by :meth:`build`; ``E`` enters as ``1 / E`` only, so :meth:`with_young_modulus` is free.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float
+    faces : (f, 3) int
+    fixed : (n,) bool
+    free : (n_free,) int
+        Indices of the free vertices, in the order of the operator's rows.
+    young_modulus, poisson_ratio : float
+    """
+
+    def __init__(self, vertices, faces, fixed, unit_transposed, young_modulus, poisson_ratio):
+        self.vertices = vertices
+        self.faces = faces
+        self.fixed = fixed
+        self.free = np.flatnonzero(~fixed)
+        self._position = np.full(len(fixed), -1, dtype=np.int64)
+        self._position[self.free] = np.arange(len(self.free))
+        self._unit = unit_transposed  # (3 n_free, 3 n_free) float32, rows = force dofs, E = 1 Pa
+        self._unit_flat = unit_transposed.reshape(-1)
+        self.young_modulus = float(young_modulus)
+        self.poisson_ratio = float(poisson_ratio)
+
+    # -- construction ------------------------------------------------------------------------
+
+    @classmethod
+    def build(cls, vertices, faces, fixed, young_modulus, poisson_ratio, *, cache=True):
+        """Assemble and invert the BEM system (or load it from the cache).
+
+        Parameters
+        ----------
+        vertices : (n, 3) float
+            Closed, manifold, outward-oriented surface (m).
+        faces : (f, 3) int
+        fixed : (n,) bool
+            Held vertices (zero displacement, unknown reaction).
+        young_modulus : float
+            E (Pa).
+        poisson_ratio : float
+            In (-1, 0.5].
+        cache : bool
+            Load from and store to the on-disk cache (:mod:`mjbem.cache`); the key covers the
+            mesh, the fixed set, ``nu`` and :data:`METHOD_VERSION`, not ``E``.
+
+        Returns
+        -------
+        Compliance
+        """
+        vertices, faces, fixed, E, nu = _validated(vertices, faces, fixed, young_modulus, poisson_ratio)
+        unit = None
+        if cache:
+            from . import cache as disk
+
+            key = disk.cache_key("compliance", METHOD_VERSION, vertices, faces, fixed, float(nu))
+            hit = disk.load(key)
+            if hit is not None:
+                unit = hit[0]["unit_transposed"]
+        if unit is None:
+            unit = _unit_compliance(vertices, faces, fixed, nu)
+            if cache:
+                disk.store(key, {"unit_transposed": unit}, {"n": len(vertices), "nu": float(nu)})
+        return cls(vertices, faces, fixed, unit, E, nu)
+
+    def with_young_modulus(self, young_modulus: float) -> "Compliance":
+        """The same operator for another Young's modulus (shares memory; no recomputation)."""
+        from .meshcheck import check_material
+
+        E, _ = check_material(young_modulus, self.poisson_ratio)
+        return Compliance(self.vertices, self.faces, self.fixed, self._unit, E, self.poisson_ratio)
+
+    # -- runtime -------------------------------------------------------------------------------
+
+    @property
+    def nbytes(self) -> int:
+        """Memory of the operator (bytes)."""
+        return self._unit.nbytes
+
+    def displacement(self, forces, indices=None) -> np.ndarray:
+        """Displacements caused by nodal forces.
+
+        Parameters
+        ----------
+        forces : (n, 3) float, or (k, 3) float with ``indices``
+            Nodal forces (N). Forces on fixed vertices go straight into the support.
+        indices : (k,) int, optional
+            Sparse form: the vertices carrying ``forces`` (repeats add up). The cost grows with
+            ``k``, not with the size of the organ.
+
+        Returns
+        -------
+        (n, 3) float
+            Displacement (m), zero on fixed vertices.
+        """
+        n = len(self.fixed)
+        forces = np.asarray(forces, dtype=float)
+        if indices is None:
+            if forces.shape != (n, 3):
+                raise ValueError(f"forces must have shape ({n}, 3); got {forces.shape}")
+            indices = np.flatnonzero(np.any(forces != 0, axis=1))
+            forces = forces[indices]
+        else:
+            indices = np.asarray(indices)
+            if indices.ndim != 1 or forces.shape != (len(indices), 3):
+                raise ValueError(
+                    f"sparse forces need indices (k,) and forces (k, 3); got {indices.shape} "
+                    f"and {forces.shape}"
+                )
+            if indices.size and (indices.min() < -n or indices.max() >= n):
+                raise ValueError(f"force indices must be in [0, {n}); got {indices.min()}..{indices.max()}")
+        if not np.isfinite(forces).all():
+            bad = indices[~np.isfinite(forces).all(axis=1)]
+            raise ValueError(f"forces must be finite; got NaN or inf at vertices {bad[:5].tolist()}")
+        u = np.zeros((n, 3))
+        u[self.free] = self.free_displacement(indices, forces).reshape(-1, 3)
+        return u
+
+    def free_displacement(self, indices, forces) -> np.ndarray:
+        """Fast path without checks: ``(3 n_free,)`` float32 displacements of the free vertices.
+
+        Parameters
+        ----------
+        indices : (k,) int
+            Loaded vertices (any, fixed ones are ignored).
+        forces : (k, 3) float
+            Their forces (N).
+        """
+        position = self._position[indices]
+        loaded = position >= 0
+        rows = (3 * position[loaded, None] + np.arange(3)).astype(np.int32).ravel()
+        data = (np.asarray(forces)[loaded] * (1.0 / self.young_modulus)).astype(np.float32).ravel()
+        m = self._unit.shape[1]
+        if _csr_matvecs is None:  # pragma: no cover
+            return data @ self._unit[rows]
+        out = np.zeros(m, dtype=np.float32)
+        _csr_matvecs(1, self._unit.shape[0], m, np.array([0, len(rows)], np.int32), rows, data,
+                     self._unit_flat, out)
+        return out
+
+    def matrix(self) -> np.ndarray:
+        """The compliance in vertex order, ``(3 n, 3 n)`` float64, ``u = matrix @ f`` (m/N).
+
+        Rows and columns of fixed vertices are zero.
+        """
+        n = len(self.fixed)
+        dof = (3 * self.free[:, None] + np.arange(3)).ravel()
+        out = np.zeros((3 * n, 3 * n))
+        out[np.ix_(dof, dof)] = self._unit.T.astype(float) / self.young_modulus
+        return out
+
+
+def _unit_compliance(vertices, faces, fixed, nu):
+    """``Xi^T`` for E = 1 Pa, float32 (3 n_free, 3 n_free): row 3 j + b = response to a unit force
+    along b at free vertex j."""
+    from .progress import Progress
+
+    n = len(vertices)
+    corner_node, _ = traction_nodes(faces, fixed)
+    with Progress("BEM assembly", n) as bar:
+        H, G = assemble(vertices, faces, nu, corner_node, progress=bar.advance)
+    free = ~fixed
+    dof_free = np.repeat(free, 3)
+    A = _mixed_matrix(H, G, fixed)
+    rhs = G[:, : 3 * n][:, dof_free]
+    del H, G
+    lu = scipy.linalg.lu_factor(A, overwrite_a=True, check_finite=False)
+    X = scipy.linalg.lu_solve(lu, rhs, overwrite_b=True, check_finite=False)[dof_free]
+    # X maps tau = t / mu on free vertices to u: divide by mu(E = 1) and by the lumped areas.
+    mu = shear_modulus(1.0, nu)
+    area = np.repeat(lumped_areas(vertices, faces)[free], 3)
+    return np.ascontiguousarray((X / (mu * area[None, :])).T, dtype=np.float32)

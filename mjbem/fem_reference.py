@@ -1,0 +1,897 @@
+"""A converged fine FEM reference for the "clamped body with a smooth patch load" benchmark.
+
+The BEM operator (:mod:`mjbem.bem`) is cross-checked against an independent peer: the same
+elastostatic problem solved by the finite element method with quadratic tetrahedra.
+
+The benchmark (:class:`ClampPatchProblem`, defined here and nowhere else)
+    A smooth closed body: a sphere of radius 0.05 m, or the organ-like bean of
+    :func:`mjbem.shapes.organ_like` with length 0.1 m. Every surface point with ``x < x_clamp``
+    (the leftmost ``clamp_fraction`` = 22 % of the body's x extent) is held, ``u = 0``. The rest
+    of the surface carries the traction field ``t(y) = p0 exp(-(|y - c| / w)^2) d``: a Gaussian
+    patch of width ``w = 0.2 * size`` and peak ``p0 = 1 kPa`` centred on the surface point ``c``
+    of largest x (the far end), with a fixed unit direction ``d`` that pushes inwards there
+    (``d . n ~ -0.8``) and shears (all three components non-zero).
+
+The FEM (:func:`reference_displacement`)
+    * Surface: the analytic shape at geodesic frequency ``refinement``, refined by conforming
+      longest-edge bisection near the clamp curve (edges down to 1/8 of the base size there,
+      growing by 0.3 per unit distance): the clamp edge is a stress singularity (displacement
+      ~ r^(1/2)) and limits the convergence of a uniform mesh to about O(h); grading restores
+      a fast convergence. New vertices are placed on the analytic surface.
+    * Volume: TetGen quality mesh (radius-edge ratio 1.5, dihedral angles >= 12 degrees) that
+      keeps the surface as given; made isoparametric (``MeshTet2``: the boundary mid-edge nodes
+      are moved onto the analytic surface, so the geometry error is O(h^3), not O(h^2)).
+    * Discretization: ``ElementVector(ElementTetP2())``, ``u = 0`` on every boundary degree of
+      freedom with ``x < x_clamp``, the traction integrated over the boundary facets outside
+      the clamp with the field evaluated at the quadrature points.
+    * Solver: conjugate gradients preconditioned by a two-level p-multigrid (quadratic ->
+      linear elements on the same mesh, Chebyshev/block-Jacobi smoothing, the linear coarse
+      problem factorized by SuperLU); SuperLU alone for small systems.
+    * Output: the displacement at arbitrary query points (e.g. the vertices of a BEM mesh of
+      the same shape, which lie on the analytic surface, within O(h^3) of the curved FEM
+      boundary) is read from the quadratic trace on the nearest curved boundary facet.
+
+    The FEM solution is computed for ``E = 1`` and cached on disk with :mod:`mjbem.cache`;
+    displacement scales exactly with ``1 / E``.
+
+Limits
+    Pure-displacement FEM is not defined at ``nu = 0.5`` (the Lame constant lambda is infinite)
+    and locks as ``nu -> 0.5``; quadratic tetrahedra are accurate up to about ``nu = 0.49``. A
+    ``ValueError`` is raised for ``nu >= 0.4999``; a mixed (Taylor-Hood P2-P1) formulation would be
+    needed there (not implemented).
+
+Convergence (``python -m mjbem.fem_reference``; numbers in the README / docstring of
+:data:`DEFAULT_REFINEMENT`).
+
+Example
+-------
+>>> problem = ClampPatchProblem("organ")                                # doctest: +SKIP
+>>> v, f = problem.surface(11)                                          # doctest: +SKIP
+>>> u = reference_displacement(problem, 1e5, 0.45, v)                   # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from mjbem._optional import require
+from mjbem.shapes import geodesic_sphere, organ_like
+
+__all__ = [
+    "ClampPatchProblem",
+    "FemSolution",
+    "solve_fem",
+    "fem_solution",
+    "reference_displacement",
+    "bem_vs_fem_error",
+    "convergence_study",
+    "DEFAULT_REFINEMENT",
+    "NU_MAX",
+]
+
+#: Base geodesic frequency of the FEM surface used by :func:`reference_displacement` by default.
+DEFAULT_REFINEMENT = 16
+
+#: Largest Poisson ratio the pure-displacement FEM accepts (see the module docstring).
+NU_MAX = 0.4999
+
+#: Bumped whenever a change alters the cached FEM numbers.
+_METHOD_VERSION = "fem-p2-iso-graded-1"
+
+#: Frequency of the surface sampled to locate the body's x extent and the load centre.
+_EXTENT_FREQUENCY = 32
+
+#: Surface grading at the clamp curve: edge length there relative to the base edge length, and
+#: growth of the target edge length per unit distance from the clamp plane.
+_CLAMP_EDGE_RATIO = 0.125
+_GRADING = 0.3
+#: A triangle is bisected while its longest edge exceeds this factor times the target length.
+_BISECT_SLACK = 1.4
+
+#: TetGen quality switches: radius-edge ratio and minimum dihedral angle (degrees).
+_TETGEN_MINRATIO = 1.5
+_TETGEN_MINDIHEDRAL = 12.0
+
+#: Quadrature orders: volume stiffness (exact for affine P2) and surface traction.
+_INTORDER_VOLUME = 2
+_INTORDER_TRACTION = 6
+
+#: Systems with more unknowns than this are solved by p-multigrid PCG instead of SuperLU.
+_DIRECT_MAX_DOFS = 20_000
+
+#: Relative residual at which PCG stops (far below the discretization error, ~1e-3).
+_PCG_RTOL = 1e-10
+_PCG_MAXITER = 1000
+#: Chebyshev smoother: polynomial degree and the lower end of its interval (fraction of lambda_max).
+_CHEBYSHEV_DEGREE = 3
+_CHEBYSHEV_LOWER = 1.0 / 15.0
+
+
+# --------------------------------------------------------------------------------------------
+# The benchmark problem
+# --------------------------------------------------------------------------------------------
+
+
+def _organ_map(unit: np.ndarray, size: float) -> np.ndarray:
+    """The map from the unit sphere to :func:`mjbem.shapes.organ_like` (same formulas).
+
+    Needed to place new surface points (bisection, mid-edge nodes) exactly on the analytic
+    surface; a test checks that it reproduces ``organ_like``'s vertices bit for bit.
+    """
+    x, y, z = unit.T
+    dimple = 0.35 * np.exp(-((x / 0.45) ** 2 + (z / 0.55) ** 2)) * np.clip(-y, 0.0, None) ** 2
+    y = y + dimple
+    ex, ey, ez = 0.5 * x, 0.32 * y, 0.25 * z
+    bend = 0.9
+    radius = 1.0 / bend
+    angle = ex / radius
+    bx = (radius + ey) * np.sin(angle)
+    by = (radius + ey) * np.cos(angle) - radius
+    return np.column_stack([bx, by, ez]) * size
+
+
+@dataclass(frozen=True)
+class ClampPatchProblem:
+    """Clamped body with a smooth Gaussian patch load: the BEM-vs-FEM benchmark.
+
+    Parameters
+    ----------
+    shape : {"sphere", "organ"}
+        ``"sphere"``: :func:`mjbem.shapes.geodesic_sphere` of radius ``size / 2``;
+        ``"organ"``: :func:`mjbem.shapes.organ_like` of length ``size``.
+    size : float
+        Length of the body along x (m); 0.1 by default (a 5 cm radius sphere, a 10 cm organ).
+    clamp_fraction : float
+        Fraction of the body's x extent, from its leftmost point, that is held (``u = 0``).
+    width_fraction : float
+        Gaussian patch width ``w = width_fraction * size``.
+    p0 : float
+        Peak traction magnitude (Pa).
+    direction : (3,) tuple of float
+        Traction direction (normalized on use); the default pushes into the far end of both
+        shapes (``d . n ~ -0.8`` there) with a shear component along y and z.
+    """
+
+    shape: str = "organ"
+    size: float = 0.1
+    clamp_fraction: float = 0.22
+    width_fraction: float = 0.2
+    p0: float = 1.0e3
+    direction: tuple[float, float, float] = (-0.8, 0.36, 0.48)
+
+    def __post_init__(self):
+        if self.shape not in ("sphere", "organ"):
+            raise ValueError(f"shape must be 'sphere' or 'organ', got {self.shape!r}")
+        if not (self.size > 0 and 0 < self.clamp_fraction < 1 and self.width_fraction > 0):
+            raise ValueError(
+                f"need size > 0, 0 < clamp_fraction < 1, width_fraction > 0; got size={self.size}, "
+                f"clamp_fraction={self.clamp_fraction}, width_fraction={self.width_fraction}"
+            )
+        d = np.asarray(self.direction, dtype=float)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) == 0:
+            raise ValueError(f"direction must be a non-zero 3-vector, got {self.direction!r}")
+
+    # -- geometry ------------------------------------------------------------------------------
+
+    def surface(self, frequency: int) -> tuple[np.ndarray, np.ndarray]:
+        """Closed outward triangle mesh of the body at geodesic ``frequency`` (for the BEM).
+
+        Returns
+        -------
+        vertices : (10 m^2 + 2, 3) float
+            Points on the analytic surface (m).
+        faces : (20 m^2, 3) int
+        """
+        if self.shape == "sphere":
+            return geodesic_sphere(frequency, 0.5 * self.size)
+        return organ_like(frequency, self.size)
+
+    def surface_map(self, unit: np.ndarray) -> np.ndarray:
+        """Map points of the unit sphere, ``(m, 3)``, onto the body's analytic surface (m)."""
+        unit = np.asarray(unit, dtype=float)
+        if self.shape == "sphere":
+            return 0.5 * self.size * unit
+        return _organ_map(unit, self.size)
+
+    @cached_property
+    def _extent(self) -> tuple[float, float, np.ndarray]:
+        vertices, _ = self.surface(_EXTENT_FREQUENCY)
+        x = vertices[:, 0]
+        return float(x.min()), float(x.max()), vertices[np.argmax(x)].copy()
+
+    @property
+    def x_clamp(self) -> float:
+        """The clamp plane: points with ``x < x_clamp`` are held (m)."""
+        x_min, x_max, _ = self._extent
+        return x_min + self.clamp_fraction * (x_max - x_min)
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Load centre ``c``: the surface point of largest x, (3,) float (m)."""
+        return self._extent[2].copy()
+
+    @property
+    def width(self) -> float:
+        """Gaussian width ``w`` of the patch load (m)."""
+        return self.width_fraction * self.size
+
+    @property
+    def unit_direction(self) -> np.ndarray:
+        """The traction direction ``d``, (3,) unit vector."""
+        d = np.asarray(self.direction, dtype=float)
+        return d / np.linalg.norm(d)
+
+    # -- boundary conditions -------------------------------------------------------------------
+
+    def clamped(self, points: np.ndarray) -> np.ndarray:
+        """Which points are held: ``x < x_clamp``.
+
+        Parameters
+        ----------
+        points : (m, 3) float
+
+        Returns
+        -------
+        (m,) bool
+        """
+        points = np.asarray(points, dtype=float)
+        return points[..., 0] < self.x_clamp
+
+    def traction(self, points: np.ndarray) -> np.ndarray:
+        """The patch traction ``p0 exp(-(|y - c| / w)^2) d`` at ``points``.
+
+        Parameters
+        ----------
+        points : (m, 3) float
+            Positions (m); any shape ``(..., 3)`` is accepted.
+
+        Returns
+        -------
+        (m, 3) float
+            Traction (Pa). It is defined everywhere; it is only applied outside the clamp.
+        """
+        points = np.asarray(points, dtype=float)
+        r2 = np.sum((points - self.centre) ** 2, axis=-1) / self.width**2
+        return (self.p0 * np.exp(-r2))[..., None] * self.unit_direction
+
+    def key(self) -> dict:
+        """The problem's parameters, for cache keys and reports."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Meshing: graded surface, TetGen, isoparametric P2 geometry
+# --------------------------------------------------------------------------------------------
+
+
+def _edges_of(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unique edges ``(ne, 2)`` and, per face, the edge index of local edge k = (v_k, v_k+1)."""
+    local = np.stack([faces, np.roll(faces, -1, axis=1)], axis=-1)
+    edges, inverse = np.unique(np.sort(local, axis=-1).reshape(-1, 2), axis=0, return_inverse=True)
+    return edges, inverse.reshape(-1, 3)
+
+
+def _bisect(unit: np.ndarray, faces: np.ndarray, physical: np.ndarray, marked: np.ndarray):
+    """Conforming longest-edge bisection of the ``marked`` faces of a closed surface.
+
+    Every marked face has its longest edge split; a face with any split edge also has its
+    longest edge split (closure, iterated), and then is divided into 2, 3 or 4 triangles.
+    New vertices are edge midpoints on the unit sphere (the caller maps them to the surface).
+    Orientation is kept; angles stay bounded below by about half the initial minimum.
+    """
+    edges, face_edges = _edges_of(faces)
+    length = np.linalg.norm(physical[edges[:, 0]] - physical[edges[:, 1]], axis=1)
+    # Longest local edge of each face; ties broken by the global edge index (deterministic).
+    ranked = length[face_edges] * (1.0 + 1e-9 * face_edges / len(edges))
+    longest = np.argmax(ranked, axis=1)
+    rows = np.arange(len(faces))
+    split = np.zeros(len(edges), dtype=bool)
+    split[face_edges[marked, longest[marked]]] = True
+    while True:
+        need = split[face_edges].any(axis=1) & ~split[face_edges[rows, longest]]
+        if not need.any():
+            break
+        split[face_edges[need, longest[need]]] = True
+    new_vertex = np.full(len(edges), -1)
+    cut = np.flatnonzero(split)
+    new_vertex[cut] = len(unit) + np.arange(len(cut))
+    mid = unit[edges[cut, 0]] + unit[edges[cut, 1]]
+    unit = np.vstack([unit, mid / np.linalg.norm(mid, axis=1, keepdims=True)])
+    # Rotate each face so that its longest edge is (a, b); m, n, p split (a,b), (b,c), (c,a).
+    rot = (longest[:, None] + np.arange(3)) % 3
+    a, b, c = (faces[rows, rot[:, k]] for k in range(3))
+    m, n, p = (new_vertex[face_edges[rows, rot[:, k]]] for k in range(3))
+    sm, sn, sp = m >= 0, n >= 0, p >= 0
+
+    def tris(mask, *triples):
+        return [np.column_stack(t)[mask] for t in triples]
+
+    out = [faces[~sm]]
+    out += tris(sm & ~sn & ~sp, (a, m, c), (m, b, c))
+    out += tris(sm & sn & ~sp, (a, m, c), (m, b, n), (m, n, c))
+    out += tris(sm & ~sn & sp, (a, m, p), (p, m, c), (m, b, c))
+    out += tris(sm & sn & sp, (a, m, p), (p, m, c), (m, b, n), (m, n, c))
+    return unit, np.vstack(out)
+
+
+def graded_surface(problem: ClampPatchProblem, refinement: int):
+    """The FEM's surface: geodesic frequency ``refinement``, refined towards the clamp curve.
+
+    Returns
+    -------
+    vertices : (n, 3) float
+        Points on the analytic surface (m).
+    faces : (f, 3) int
+        Outward triangles.
+    unit : (n, 3) float
+        The vertices' preimages on the unit sphere (``problem.surface_map(unit) == vertices``).
+    """
+    unit, faces = geodesic_sphere(int(refinement))
+    vertices = problem.surface_map(unit)
+    h0 = _mean_edge(vertices, faces)
+    x_clamp = problem.x_clamp
+    for _ in range(64):
+        tri = vertices[faces]
+        x = tri[..., 0]
+        straddles = (x.min(axis=1) < x_clamp) & (x.max(axis=1) > x_clamp)
+        distance = np.where(straddles, 0.0, np.abs(x - x_clamp).min(axis=1))
+        target = np.minimum(h0, _CLAMP_EDGE_RATIO * h0 + _GRADING * distance)
+        longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
+        marked = longest > _BISECT_SLACK * target
+        if not marked.any():
+            break
+        unit, faces = _bisect(unit, faces, vertices, marked)
+        vertices = problem.surface_map(unit)
+    return vertices, faces, unit
+
+
+def _mean_edge(vertices, faces) -> float:
+    e = vertices[faces] - vertices[np.roll(faces, 1, axis=1)]
+    return float(np.linalg.norm(e, axis=-1).mean())
+
+
+def _tet_mesh(problem: ClampPatchProblem, refinement: int):
+    """Isoparametric quadratic tetrahedral mesh of the body; returns ``(MeshTet2, MeshTet1)``."""
+    tetgen = require("tetgen", "fem")
+    skfem = require("skfem", "fem")
+
+    vertices, faces, unit = graded_surface(problem, refinement)
+    tg = tetgen.TetGen(vertices, faces.astype(np.int32))
+    nodes, tets, *_ = tg.tetrahedralize(
+        quality=True,
+        nobisect=True,  # keep the analytic surface vertices and triangles as they are
+        minratio=_TETGEN_MINRATIO,
+        mindihedral=_TETGEN_MINDIHEDRAL,
+    )
+    if not np.array_equal(nodes[: len(vertices)], vertices):
+        raise RuntimeError("TetGen did not keep the surface vertices first and unchanged")
+    mesh1 = skfem.MeshTet(np.ascontiguousarray(nodes.T, dtype=float),
+                          np.ascontiguousarray(tets.T, dtype=np.int64))
+    boundary = mesh1.boundary_facets()
+    if boundary.size != len(faces) or mesh1.facets[:, boundary].max() >= len(vertices):
+        raise RuntimeError(
+            f"TetGen changed the surface: {boundary.size} boundary facets for {len(faces)} "
+            "input triangles"
+        )
+    mesh2 = skfem.MeshTet2.from_mesh(mesh1)
+    # Mid-edge nodes of boundary edges onto the analytic surface, through the preimages.
+    nv = mesh1.nvertices
+    dofs = np.unique(mesh2.dofs.get_facet_dofs(boundary).flatten())
+    edge = dofs[dofs >= nv] - nv
+    a, b = mesh1.edges[:, edge]
+    mid = unit[a] + unit[b]
+    doflocs = mesh2.doflocs.copy()
+    doflocs[:, nv + edge] = problem.surface_map(mid / np.linalg.norm(mid, axis=1,
+                                                                      keepdims=True)).T
+    return skfem.MeshTet2(doflocs, mesh2.t), mesh1
+
+
+# --------------------------------------------------------------------------------------------
+# Assembly and solvers
+# --------------------------------------------------------------------------------------------
+
+
+def _stiffness(scalar_basis, vector_basis, lam: float, mu: float, chunk: int = 4000):
+    """Elasticity stiffness matrix, vectorized over elements (same result as ``asm`` of
+    ``skfem.models.elasticity.linear_elasticity``, several times faster).
+
+    With scalar shape functions ``phi_k`` and ``A_klab = int d_a phi_k d_b phi_l``, the block of
+    components ``(c, d)`` is ``mu delta_cd A_klaa + mu A_kldc + lambda A_klcd``.
+    """
+    import scipy.sparse as sp
+
+    grads = np.stack([scalar_basis.basis[k][0].grad for k in range(scalar_basis.Nbfun)])
+    dx = scalar_basis.dx
+    element_dofs = vector_basis.element_dofs  # (30, ne), local dof 3k + c
+    n_elements, nb, n = dx.shape[0], grads.shape[0], vector_basis.N
+    eye = np.eye(3)
+    total = None
+    for start in range(0, n_elements, chunk):
+        e = slice(start, min(start + chunk, n_elements))
+        g = grads[:, :, e, :]
+        a = np.einsum("kaeq,lbeq,eq->eklab", g, g, dx[e], optimize=True)
+        trace = np.einsum("eklaa->ekl", a)
+        local = mu * trace[..., None, None] * eye + mu * np.swapaxes(a, -1, -2) + lam * a
+        local = local.transpose(0, 1, 3, 2, 4).reshape(-1, 3 * nb, 3 * nb)
+        d = element_dofs[:, e].T
+        rows = np.broadcast_to(d[:, :, None], local.shape).ravel()
+        cols = np.broadcast_to(d[:, None, :], local.shape).ravel()
+        part = sp.csr_matrix((local.ravel(), (rows, cols)), shape=(n, n))
+        total = part if total is None else total + part
+    return total
+
+
+def _prolongation(mesh1, vector_basis):
+    """Linear-element (P1) vector dofs -> quadratic ones: vertices copy, mid-edges average."""
+    import scipy.sparse as sp
+
+    nv = mesh1.nvertices
+    nodal, edge_dofs, edges = vector_basis.nodal_dofs, vector_basis.edge_dofs, mesh1.edges
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        rows.append(nodal[k])
+        cols.append(3 * np.arange(nv) + k)
+        vals.append(np.ones(nv))
+        for j in range(2):
+            rows.append(edge_dofs[k])
+            cols.append(3 * edges[j] + k)
+            vals.append(np.full(edges.shape[1], 0.5))
+    rows, cols, vals = map(np.concatenate, (rows, cols, vals))
+    return sp.csr_matrix((vals, (rows, cols)), shape=(vector_basis.N, 3 * nv))
+
+
+class _TwoLevel:
+    """Symmetric two-level p-multigrid preconditioner: Chebyshev(block Jacobi) smoothing on the
+    quadratic space, Galerkin coarse problem on the linear space solved by SuperLU."""
+
+    def __init__(self, a, prolong):
+        from scipy.sparse.linalg import splu
+
+        self.a = a
+        keep = np.flatnonzero(np.asarray(abs(prolong).sum(axis=0)).ravel() > 0)
+        self.p = prolong[:, keep].tocsr()
+        self.pt = self.p.T.tocsr()
+        coarse = (self.pt @ a @ self.p).tocsc()
+        self.lu = splu(coarse, permc_spec="MMD_AT_PLUS_A")
+        self.n_coarse = coarse.shape[0]
+        # 3x3 block Jacobi: a node's three components are free or fixed together, so the free
+        # unknowns come in consecutive triples.
+        n = a.shape[0]
+        base = 3 * np.arange(n // 3)
+        blocks = np.empty((n // 3, 3, 3))
+        for i in range(3):
+            for j in range(3):
+                blocks[:, i, j] = np.asarray(a[base + i, base + j]).ravel()
+        self.block_inverse = np.linalg.inv(blocks)
+        x = np.random.default_rng(0).standard_normal(n)
+        for _ in range(20):  # power iteration for lambda_max(D^-1 A)
+            y = self._jacobi(a @ x)
+            lam = np.linalg.norm(y) / np.linalg.norm(x)
+            x = y / np.linalg.norm(y)
+        self.lmax = 1.1 * lam
+        self.lmin = _CHEBYSHEV_LOWER * self.lmax
+
+    def _jacobi(self, r):
+        return np.einsum("bij,bj->bi", self.block_inverse, r.reshape(-1, 3)).ravel()
+
+    def _smooth(self, x, b):
+        theta, delta = 0.5 * (self.lmax + self.lmin), 0.5 * (self.lmax - self.lmin)
+        sigma = theta / delta
+        rho = 1.0 / sigma
+        r = b - self.a @ x
+        d = self._jacobi(r) / theta
+        for _ in range(_CHEBYSHEV_DEGREE):
+            x = x + d
+            r = r - self.a @ d
+            rho_next = 1.0 / (2.0 * sigma - rho)
+            d = rho_next * rho * d + (2.0 * rho_next / delta) * self._jacobi(r)
+            rho = rho_next
+        return x
+
+    def __call__(self, b):
+        x = self._smooth(np.zeros_like(b), b)
+        x = x + self.p @ self.lu.solve(self.pt @ (b - self.a @ x))
+        return self._smooth(x, b)
+
+
+def _pcg_p_multigrid(a, b, vector_basis, mesh1, free):
+    from scipy.sparse.linalg import LinearOperator, cg
+
+    preconditioner = _TwoLevel(a, _prolongation(mesh1, vector_basis)[free])
+    iterations = [0]
+
+    def count(_):
+        iterations[0] += 1
+
+    op = LinearOperator(a.shape, matvec=preconditioner, dtype=float)
+    x, info = cg(a, b, rtol=_PCG_RTOL, maxiter=_PCG_MAXITER, M=op, callback=count)
+    if info != 0:
+        raise RuntimeError(f"FEM PCG did not converge in {iterations[0]} iterations (info={info})")
+    return x, iterations[0]
+
+
+# --------------------------------------------------------------------------------------------
+# FEM solve
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FemSolution:
+    """The FEM surface displacement for ``E = 1``, as a quadratic field on boundary facets.
+
+    Attributes
+    ----------
+    facet_points : (nf, 6, 3) float
+        The six nodes of each curved boundary facet: three vertices, then the mid-edge nodes of
+        edges (0,1), (1,2), (2,0) (m).
+    facet_u : (nf, 6, 3) float
+        Displacement at those nodes for ``E = 1`` Pa (m); scale by ``1 / E``.
+    meta : dict
+        Sizes and timings of the solve.
+    """
+
+    facet_points: np.ndarray
+    facet_u: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def displacement(self, points: np.ndarray, young_modulus: float = 1.0) -> np.ndarray:
+        """Displacement at surface ``points``, ``(m, 3)`` -> ``(m, 3)`` (m), for modulus E."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        facet, xi, eta, _ = _locate_on_facets(self.facet_points, points)
+        shape = _p2_triangle(xi, eta)  # (m, 6)
+        return np.einsum("ma,mak->mk", shape, self.facet_u[facet]) / young_modulus
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance from ``points`` to the curved FEM boundary, ``(m,)`` (m)."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        return _locate_on_facets(self.facet_points, points)[3]
+
+
+def _check_material(young_modulus: float | None, poisson_ratio: float) -> None:
+    if young_modulus is not None and not (np.isfinite(young_modulus) and young_modulus > 0):
+        raise ValueError(f"young_modulus must be a positive finite number (Pa), got {young_modulus}")
+    if not np.isfinite(poisson_ratio) or poisson_ratio <= -1.0:
+        raise ValueError(f"poisson_ratio must be in (-1, {NU_MAX}), got {poisson_ratio}")
+    if poisson_ratio >= NU_MAX:
+        raise ValueError(
+            f"poisson_ratio={poisson_ratio} >= {NU_MAX}: the pure-displacement FEM reference is "
+            "undefined at nu = 0.5 (the Lame constant lambda = E nu / ((1 + nu)(1 - 2 nu)) is "
+            "infinite) and locks close to it; a mixed u-p (Taylor-Hood P2-P1) formulation would "
+            "be needed (not implemented)"
+        )
+
+
+def solve_fem(problem: ClampPatchProblem, poisson_ratio: float,
+              refinement: int = DEFAULT_REFINEMENT, *, solver: str = "auto",
+              verbose: bool = False) -> FemSolution:
+    """Solve the benchmark by P2 FEM for ``E = 1`` (no cache; see :func:`fem_solution`).
+
+    Parameters
+    ----------
+    problem : ClampPatchProblem
+    poisson_ratio : float
+        In ``(-1, 0.4999)``.
+    refinement : int
+        Base geodesic frequency of the FEM surface (graded towards the clamp curve).
+    solver : {"auto", "direct", "pcg"}
+        SuperLU, p-multigrid preconditioned CG, or SuperLU up to ``_DIRECT_MAX_DOFS`` unknowns.
+    verbose : bool
+        Print sizes and timings.
+
+    Returns
+    -------
+    FemSolution
+    """
+    _check_material(None, poisson_ratio)
+    if solver not in ("auto", "direct", "pcg"):
+        raise ValueError(f"solver must be 'auto', 'direct' or 'pcg', got {solver!r}")
+    skfem = require("skfem", "fem")
+    from skfem.models.elasticity import lame_parameters
+
+    timings = {}
+    t0 = time.perf_counter()
+    mesh, mesh1 = _tet_mesh(problem, int(refinement))
+    timings["mesh_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    element = skfem.ElementVector(skfem.ElementTetP2())
+    basis = skfem.Basis(mesh, element, intorder=_INTORDER_VOLUME)
+    scalar_basis = skfem.Basis(mesh, skfem.ElementTetP2(), intorder=_INTORDER_VOLUME)
+    lam, mu = lame_parameters(1.0, poisson_ratio)
+    stiffness = _stiffness(scalar_basis, basis, lam, mu)
+
+    x_clamp = problem.x_clamp
+    boundary_dofs = basis.get_dofs().flatten()
+    fixed = boundary_dofs[basis.doflocs[0, boundary_dofs] < x_clamp]
+    # Load every boundary facet that is not entirely inside the clamp (the traction is ~1e-6 p0
+    # at the clamp anyway; the rows of fixed unknowns are dropped below).
+    bfacets = mesh.boundary_facets()
+    in_clamp = np.all(mesh1.p[0, mesh1.facets[:, bfacets]] < x_clamp, axis=0)
+    facet_basis = skfem.FacetBasis(mesh, element, facets=bfacets[~in_clamp],
+                                   intorder=_INTORDER_TRACTION)
+
+    def _load(v, w):
+        t = problem.traction(np.moveaxis(np.asarray(w.x), 0, -1))  # (nf, nqp, 3)
+        return t[..., 0] * v[0] + t[..., 1] * v[1] + t[..., 2] * v[2]
+
+    load = skfem.asm(skfem.LinearForm(_load), facet_basis)
+    free = np.setdiff1d(np.arange(basis.N), fixed)
+    k_ff = stiffness[free][:, free].tocsr()
+    f_f = load[free]
+    del stiffness
+    timings["assembly_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    method = solver
+    if method == "auto":
+        method = "direct" if len(free) <= _DIRECT_MAX_DOFS else "pcg"
+    if method == "direct":
+        from scipy.sparse.linalg import spsolve
+
+        u_f, iterations = spsolve(k_ff.tocsc(), f_f, permc_spec="MMD_AT_PLUS_A"), 0
+    else:
+        u_f, iterations = _pcg_p_multigrid(k_ff, f_f, basis, mesh1, free)
+    timings["solve_s"] = time.perf_counter() - t0
+    u = np.zeros(basis.N)
+    u[free] = u_f
+    if not np.all(np.isfinite(u)):
+        raise RuntimeError("FEM solve produced non-finite displacements")
+
+    facet_points, facet_u = _boundary_trace(mesh, mesh1, basis, u)
+    meta = dict(
+        problem=problem.key(), poisson_ratio=float(poisson_ratio), refinement=int(refinement),
+        n_tets=int(mesh.t.shape[1]), n_vertices=int(mesh1.nvertices),
+        n_surface_triangles=int(len(facet_points)), n_dofs=int(basis.N), n_free=int(len(free)),
+        nnz=int(k_ff.nnz), solver=method, iterations=int(iterations), method=_METHOD_VERSION,
+        **timings,
+    )
+    if verbose:
+        print(
+            f"  FEM {problem.shape} nu={poisson_ratio} refinement={refinement}: "
+            f"{meta['n_tets']} tets, {meta['n_free']} unknowns, mesh {timings['mesh_s']:.1f} s, "
+            f"assembly {timings['assembly_s']:.1f} s, {method} solve {timings['solve_s']:.1f} s"
+            + (f" ({iterations} iterations)" if iterations else ""),
+            flush=True,
+        )
+    return FemSolution(facet_points, facet_u, meta)
+
+
+def _boundary_trace(mesh, mesh1, basis, u):
+    """Nodes and displacement of the six-node boundary facets, ``(nf, 6, 3)`` each."""
+    nv = mesh1.nvertices
+    fv = mesh1.facets[:, mesh1.boundary_facets()].T  # (nf, 3)
+    edges = np.sort(mesh1.edges, axis=0)
+    edge_key = edges[0].astype(np.int64) * nv + edges[1]
+    order = np.argsort(edge_key)
+    sides = np.sort(np.stack([fv, np.roll(fv, -1, axis=1)], axis=-1), axis=-1)  # (0,1),(1,2),(2,0)
+    side_key = sides[..., 0].astype(np.int64) * nv + sides[..., 1]
+    side_edge = order[np.clip(np.searchsorted(edge_key[order], side_key), 0, len(order) - 1)]
+    if not np.array_equal(edge_key[side_edge], side_key):
+        raise RuntimeError("boundary facet edges not found in the mesh")
+    dofs = np.concatenate([basis.nodal_dofs[:, fv], basis.edge_dofs[:, side_edge]], axis=-1)
+    points = np.concatenate([mesh.doflocs[:, fv], mesh.doflocs[:, nv + side_edge]], axis=-1)
+    return (np.ascontiguousarray(np.moveaxis(points, 0, -1)),
+            np.ascontiguousarray(np.moveaxis(u[dofs], 0, -1)))
+
+
+def _p2_triangle(xi, eta, derivatives: bool = False):
+    """Quadratic Lagrange triangle shape functions (vertices, then mid-sides 01, 12, 20)."""
+    l0, l1, l2 = 1.0 - xi - eta, xi, eta
+    n = np.stack([l0 * (2 * l0 - 1), l1 * (2 * l1 - 1), l2 * (2 * l2 - 1),
+                  4 * l0 * l1, 4 * l1 * l2, 4 * l2 * l0], axis=-1)
+    if not derivatives:
+        return n
+    zero = np.zeros_like(l0)
+    dxi = np.stack([1 - 4 * l0, 4 * l1 - 1, zero, 4 * (l0 - l1), 4 * l2, -4 * l2], axis=-1)
+    deta = np.stack([1 - 4 * l0, zero, 4 * l2 - 1, -4 * l1, 4 * l1, 4 * (l0 - l2)], axis=-1)
+    return n, dxi, deta
+
+
+def _clamp_to_triangle(xi, eta):
+    """Pull reference coordinates back into the triangle (exact enough near it)."""
+    xi = np.clip(xi, 0.0, 1.0)
+    eta = np.clip(eta, 0.0, 1.0)
+    scale = 1.0 / np.maximum(xi + eta, 1.0)
+    return xi * scale, eta * scale
+
+
+def _dot(a, b):
+    return np.einsum("...k,...k", a, b)
+
+
+def _locate_on_facets(facet_points, points, candidates: int = 8, newton_steps: int = 4):
+    """Closest point on the curved six-node facets: facet index, (xi, eta) and distance.
+
+    The ``candidates`` facets with the nearest centroids are tried; on each, the closest point
+    of the flat triangle of its vertices starts a few Gauss-Newton steps on the curved facet.
+    """
+    from scipy.spatial import cKDTree
+
+    k = min(candidates, len(facet_points))
+    _, cand = cKDTree(facet_points[:, :3].mean(axis=1)).query(points, k=k)
+    cand = cand.reshape(len(points), k)
+    nodes = facet_points[cand]  # (m, k, 6, 3)
+    p = points[:, None, :]
+    a = nodes[..., 0, :]
+    e1, e2, d = nodes[..., 1, :] - a, nodes[..., 2, :] - a, p - a
+    g11, g12, g22 = _dot(e1, e1), _dot(e1, e2), _dot(e2, e2)
+    r1, r2 = _dot(e1, d), _dot(e2, d)
+    det = g11 * g22 - g12**2
+    xi, eta = _clamp_to_triangle((g22 * r1 - g12 * r2) / det, (g11 * r2 - g12 * r1) / det)
+    for _ in range(newton_steps):
+        n, dxi, deta = _p2_triangle(xi, eta, derivatives=True)
+        x = np.einsum("mka,mkaj->mkj", n, nodes)
+        j1 = np.einsum("mka,mkaj->mkj", dxi, nodes)
+        j2 = np.einsum("mka,mkaj->mkj", deta, nodes)
+        r = p - x
+        g11, g12, g22 = _dot(j1, j1), _dot(j1, j2), _dot(j2, j2)
+        b1, b2 = _dot(j1, r), _dot(j2, r)
+        det = g11 * g22 - g12**2
+        xi, eta = _clamp_to_triangle(xi + (g22 * b1 - g12 * b2) / det,
+                                     eta + (g11 * b2 - g12 * b1) / det)
+    x = np.einsum("mka,mkaj->mkj", _p2_triangle(xi, eta), nodes)
+    dist = np.linalg.norm(p - x, axis=-1)
+    best = np.argmin(dist, axis=1)
+    rows = np.arange(len(points))
+    return cand[rows, best], xi[rows, best], eta[rows, best], dist[rows, best]
+
+
+# --------------------------------------------------------------------------------------------
+# Cache and public entry points
+# --------------------------------------------------------------------------------------------
+
+
+def _cache_key(problem: ClampPatchProblem, poisson_ratio: float, refinement: int) -> str:
+    from mjbem import cache
+
+    p = problem.key()
+    digest = cache.cache_key(
+        "fem-reference", _METHOD_VERSION, p["shape"], float(p["size"]),
+        float(p["clamp_fraction"]), float(p["width_fraction"]), float(p["p0"]),
+        [float(v) for v in p["direction"]], float(poisson_ratio), int(refinement),
+        _CLAMP_EDGE_RATIO, _GRADING, _BISECT_SLACK, _TETGEN_MINRATIO, _TETGEN_MINDIHEDRAL,
+        _INTORDER_VOLUME, _INTORDER_TRACTION,
+    )
+    return f"fem-{digest}"
+
+
+def fem_solution(problem: ClampPatchProblem, poisson_ratio: float,
+                 refinement: int = DEFAULT_REFINEMENT, *, use_cache: bool = True,
+                 verbose: bool = False) -> FemSolution:
+    """The FEM solution of ``problem`` for ``E = 1`` (see :func:`solve_fem`), cached on disk
+    with :mod:`mjbem.cache` (``$MJBEM_CACHE_DIR`` or ``~/.cache/mjbem``)."""
+    from mjbem import cache
+
+    _check_material(None, poisson_ratio)
+    key = _cache_key(problem, poisson_ratio, refinement)
+    if use_cache:
+        entry = cache.load(key)
+        if entry is not None:
+            arrays, meta = entry
+            return FemSolution(arrays["facet_points"], arrays["facet_u"], meta)
+    sol = solve_fem(problem, poisson_ratio, refinement, verbose=verbose)
+    if use_cache:
+        cache.store(key, {"facet_points": sol.facet_points, "facet_u": sol.facet_u}, sol.meta)
+    return sol
+
+
+def reference_displacement(problem: ClampPatchProblem, young_modulus: float, poisson_ratio: float,
+                           points: np.ndarray, *, refinement: int = DEFAULT_REFINEMENT,
+                           use_cache: bool = True, verbose: bool = False) -> np.ndarray:
+    """FEM reference displacement of ``problem`` at surface ``points``.
+
+    Parameters
+    ----------
+    problem : ClampPatchProblem
+    young_modulus : float
+        E (Pa), > 0. The solution is computed (and cached) for E = 1 and divided by E.
+    poisson_ratio : float
+        nu in (-1, 0.4999); see the module docstring for nu = 0.5.
+    points : (m, 3) float
+        Query points on the analytic surface (m), e.g. BEM mesh vertices from
+        ``problem.surface(frequency)``.
+    refinement : int
+        Base frequency of the FEM surface; :data:`DEFAULT_REFINEMENT` is converged to well
+        below 0.5 %.
+    use_cache : bool
+        Read and write the on-disk cache.
+
+    Returns
+    -------
+    (m, 3) float
+        Displacement (m).
+    """
+    _check_material(young_modulus, poisson_ratio)
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+        raise ValueError(f"points must be a finite (m, 3) array, got shape {points.shape}")
+    sol = fem_solution(problem, poisson_ratio, refinement, use_cache=use_cache, verbose=verbose)
+    return sol.displacement(points, young_modulus)
+
+
+def relative_l2(u, reference, mask=None) -> float:
+    """``|u - reference| / |reference|`` over the rows selected by ``mask`` (all by default)."""
+    u, reference = np.asarray(u), np.asarray(reference)
+    if mask is not None:
+        u, reference = u[mask], reference[mask]
+    return float(np.linalg.norm(u - reference) / np.linalg.norm(reference))
+
+
+def bem_vs_fem_error(problem: ClampPatchProblem, frequency: int, young_modulus: float,
+                     poisson_ratio: float, *, refinement: int = DEFAULT_REFINEMENT) -> float:
+    """Relative L2 error of the BEM surface displacement against the FEM reference.
+
+    The BEM (:func:`mjbem.bem.solve_mixed`) is solved on ``problem.surface(frequency)`` with
+    ``fixed = problem.clamped(vertices)``, ``u_fixed = 0`` and ``t_free = problem.traction``
+    at the vertices; the error is ``|u_bem - u_fem| / |u_fem|`` over the free vertices.
+    """
+    from mjbem import bem
+
+    vertices, faces = problem.surface(frequency)
+    fixed = problem.clamped(vertices)
+    u_bem, _ = bem.solve_mixed(vertices, faces, fixed, np.zeros_like(vertices),
+                               problem.traction(vertices), young_modulus, poisson_ratio)
+    u_fem = reference_displacement(problem, young_modulus, poisson_ratio, vertices,
+                                   refinement=refinement)
+    return relative_l2(u_bem, u_fem, ~fixed)
+
+
+# --------------------------------------------------------------------------------------------
+# Convergence study: python -m mjbem.fem_reference
+# --------------------------------------------------------------------------------------------
+
+
+def convergence_study(shapes=("sphere", "organ"), poisson_ratios=(0.3, 0.45),
+                      refinements=(8, 12, 16), query_frequency: int = 11,
+                      use_cache: bool = True) -> list[dict]:
+    """Relative L2 change of the surface displacement (at the BEM vertices of
+    ``query_frequency``, free ones) between successive FEM refinements, and against the finest."""
+    rows = []
+    for shape in shapes:
+        problem = ClampPatchProblem(shape)
+        vertices, _ = problem.surface(query_frequency)
+        free = ~problem.clamped(vertices)
+        for nu in poisson_ratios:
+            solutions = [fem_solution(problem, nu, r, use_cache=use_cache, verbose=True)
+                         for r in refinements]
+            u = [s.displacement(vertices) for s in solutions]
+            for i, (r, s) in enumerate(zip(refinements, solutions)):
+                row = dict(shape=shape, nu=nu, refinement=r, n_tets=s.meta["n_tets"],
+                           n_free=s.meta["n_free"], time_s=s.meta["mesh_s"]
+                           + s.meta["assembly_s"] + s.meta["solve_s"],
+                           iterations=s.meta["iterations"])
+                row["change_from_previous"] = relative_l2(u[i - 1], u[i], free) if i else None
+                row["diff_to_finest"] = relative_l2(u[i], u[-1], free) if i < len(u) - 1 else None
+                rows.append(row)
+    return rows
+
+
+def _main(argv=None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--shapes", nargs="+", default=["sphere", "organ"])
+    parser.add_argument("--nu", nargs="+", type=float, default=[0.3, 0.45])
+    parser.add_argument("--refinements", nargs="+", type=int, default=[8, 12, 16])
+    parser.add_argument("--query-frequency", type=int, default=11)
+    parser.add_argument("--no-cache", action="store_true")
+    args = parser.parse_args(argv)
+    rows = convergence_study(args.shapes, args.nu, args.refinements, args.query_frequency,
+                             use_cache=not args.no_cache)
+    print(f"\nsurface displacement at the free vertices of the frequency-{args.query_frequency} "
+          "BEM mesh; relative L2 change between FEM refinements")
+    print(f"{'shape':7s} {'nu':>5s} {'refine':>6s} {'tets':>8s} {'unknowns':>9s} {'time s':>7s} "
+          f"{'PCG it':>6s} {'vs previous':>12s} {'vs finest':>10s}")
+    for r in rows:
+        prev = "" if r["change_from_previous"] is None else f"{r['change_from_previous']:.2e}"
+        fin = "" if r["diff_to_finest"] is None else f"{r['diff_to_finest']:.2e}"
+        print(f"{r['shape']:7s} {r['nu']:5.2f} {r['refinement']:6d} {r['n_tets']:8d} "
+              f"{r['n_free']:9d} {r['time_s']:7.1f} {r['iterations']:6d} {prev:>12s} {fin:>10s}")
+
+
+if __name__ == "__main__":
+    _main()

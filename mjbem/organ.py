@@ -1,0 +1,791 @@
+"""An organ as a physical object: surfaces, material, compliance, pressure mask and particle state.
+
+Data flow of :meth:`Organ.step` (Zhu & Gu 2012, sections 3.2-3.4)::
+
+    loads on particles / surface points / coarse vertices        apply_forces()   (N)
+      -> nodal forces on the coarse mesh (barycentric split)     held until clear_forces()
+      -> forces on held vertices go into the support; the rest through the pressure mask
+      -> coarse target displacements  u = Xi f                   Compliance      (m)
+      -> particle targets  x_t = x_rest + B u                    barycentric map
+      -> zero-length damped springs  x'' = k (x_t - x) - d x'    SpringLayer     (per unit mass)
+      -> particle positions; render vertices on demand through the kernel map
+
+Targets are recomputed only when the load changed; an organ whose particles have settled on
+unchanged targets (in particular an untouched organ at rest) skips the spring update.
+
+Units: metres, seconds, newtons, kilograms; the material's ``stiffness`` (1/s^2) and
+``damping`` (1/s) are rates per unit particle mass (see :mod:`mjbem.material`).
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+from scipy import sparse
+
+from .interp import barycentric_map
+from .material import Material
+from .springs import SpringLayer
+
+__all__ = ["Organ", "OrganState", "SETTLE_TOLERANCE", "SETTLE_CHECK_INTERVAL"]
+
+#: Default settle tolerance (m): when the load has not changed, every particle is within this
+#: distance of its target and moves slower than ``tolerance * omega0``, the particles are snapped
+#: onto their targets and the spring update stops until the load changes. 1 nm: far below what
+#: a render or a contact can resolve, and 1e-8 of a 10 cm organ.
+SETTLE_TOLERANCE = 1.0e-9
+
+#: While the load is unchanged, the settle test (two passes over the state) runs every this many
+#: steps, so that its cost is a small fraction of a spring update.
+SETTLE_CHECK_INTERVAL = 8
+
+#: Barycentric coordinates given to :meth:`Organ.apply_forces` must sum to 1 within this.
+BARYCENTRIC_TOLERANCE = 1.0e-6
+
+
+_NO_LOAD = (np.zeros(0, np.int64), np.zeros((0, 3)))
+
+
+class OrganState(SimpleNamespace):
+    """A snapshot of an organ's dynamic state (copies), from :meth:`Organ.get_state`."""
+
+
+def _as_readonly(array: np.ndarray) -> np.ndarray:
+    view = array.view()
+    view.flags.writeable = False
+    return view
+
+
+def _surface_arrays(surfaces):
+    """Pull what the organ needs out of an ``OrganSurfaces``-like object (duck-typed).
+
+    Expects ``surfaces.coarse`` (``.vertices``, ``.faces``), ``surfaces.particles`` with
+    ``.positions (p, 3)``, ``.face (p,)`` and ``.barycentric (p, 3)``, and optionally
+    ``surfaces.fine`` and a particle -> render map.
+    """
+    try:
+        coarse = surfaces.coarse
+        particles = surfaces.particles
+        vertices = np.asarray(coarse.vertices, dtype=float)
+        faces = np.asarray(coarse.faces, dtype=np.int64)
+        positions = np.asarray(particles.positions, dtype=float)
+        face = np.asarray(particles.face, dtype=np.int64)
+        bary = np.asarray(particles.barycentric, dtype=float)
+    except AttributeError as exc:
+        raise TypeError(
+            "surfaces must provide .coarse (.vertices, .faces) and .particles (.positions, .face, "
+            f".barycentric), like mjbem.surfaces.OrganSurfaces; {exc}"
+        ) from None
+    n, p = len(vertices), len(positions)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"coarse mesh must be (n, 3) vertices and (f, 3) faces; got "
+                         f"{vertices.shape} and {faces.shape}")
+    if positions.shape != (p, 3) or face.shape != (p,) or bary.shape != (p, 3):
+        raise ValueError(
+            f"particles need positions (p, 3), face (p,), barycentric (p, 3); got "
+            f"{positions.shape}, {face.shape}, {bary.shape}"
+        )
+    if p == 0:
+        raise ValueError("the organ has no particles")
+    if face.min() < 0 or face.max() >= len(faces):
+        raise ValueError(f"particle faces must index the {len(faces)} coarse faces; got "
+                         f"{face.min()}..{face.max()}")
+    fine = getattr(surfaces, "fine", None)
+    render_map = None
+    for name in ("particles_to_render", "render_map", "kernel_map", "particle_to_fine"):
+        render_map = getattr(surfaces, name, None)
+        if render_map is not None:
+            break
+    return vertices, faces, positions, face, bary, fine, render_map
+
+
+def _coarse_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume of a closed, outward-oriented triangle mesh (m^3), divergence theorem."""
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _particle_area_shares(vertices, faces, B) -> np.ndarray:
+    """Each particle's share of the surface area, summing to 1.
+
+    The lumped area of each coarse vertex (a third of its faces' areas) is split among the
+    particles in proportion to their barycentric weight on that vertex; vertices that no
+    particle touches are left out and the shares renormalized. With particles at the coarse
+    vertices (density 1) a particle's share is its vertex's lumped area.
+    """
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    face_area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    lumped = np.bincount(faces.reshape(-1), weights=np.repeat(face_area / 3.0, 3),
+                         minlength=len(vertices))
+    support = np.asarray(B.sum(axis=0)).reshape(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        per_weight = np.where(support > 0, lumped / support, 0.0)
+    share = B @ per_weight
+    total = share.sum()
+    if not total > 0:
+        raise ValueError("particles carry no surface area: check their faces and barycentric coordinates")
+    return share / total
+
+
+class Organ:
+    """A deformable organ: BEM statics, particle-spring dynamics, and their state.
+
+    Parameters
+    ----------
+    surfaces : OrganSurfaces-like
+        The organ's three surfaces (:mod:`mjbem.surfaces`): ``.coarse`` (``trimesh.Trimesh``, m,
+        the BEM mesh, closed and outward), ``.particles`` (``.positions (p, 3)``, ``.face (p,)``
+        and ``.barycentric (p, 3)`` on the coarse mesh) and, for :meth:`render_vertices`,
+        ``.fine`` (``trimesh.Trimesh``) with a ``(r, p)`` particle -> render map.
+    material : Material, optional
+        Default :meth:`Material.porcine_liver`.
+    fixed : (n,) bool, optional
+        Held coarse vertices (zero displacement). Default: ``compliance.fixed`` if a compliance
+        is given, else ``surfaces.fixed``. An organ must be held somewhere.
+    compliance : mjbem.bem.Compliance-like, optional
+        Precomputed operator with ``.displacement(forces, indices=...)`` (and, if present, the
+        fast ``.free_displacement(indices, forces)``, ``.young_modulus``, ``.poisson_ratio``,
+        ``.fixed``, ``.with_young_modulus(E)``). Default: ``Compliance.build(...)`` on the coarse
+        mesh (from the on-disk cache when available). One built for another ``E`` is rescaled;
+        one built for another Poisson ratio is rejected.
+    mask_scale : float or None
+        The paper's mask scale (neighbours / coarse vertices, 0.01-0.05) of the default
+        :class:`mjbem.mask.PressureMask`, which leaves the held vertices out. ``None``: no mask
+        (forces act on the vertices they land on).
+    mask : object, optional
+        A ready mask with ``.spread(indices, forces) -> (indices, forces)``; overrides
+        ``mask_scale``.
+    particle_masses : (p,) float or float, optional
+        Particle masses (kg). Default: the organ's mass ``density * volume`` (volume enclosed
+        by the coarse mesh) shared among the particles by surface-area fraction (see
+        :func:`_particle_area_shares`). The masses do not change the motion (the spring rates
+        are per unit mass); they set :meth:`spring_forces` and :meth:`kinetic_energy`.
+    render_map : (r, p) sparse or dense, optional
+        Particle displacements -> render-vertex displacements (rows normalized). Default: the
+        surfaces' own map (``particles_to_render``, ``render_map`` or ``kernel_map``).
+    integrator : {"exact", "rk2"}
+        Spring integrator (:class:`mjbem.springs.SpringLayer`). ``"exact"`` is stable for any
+        step.
+    settle_tolerance : float
+        Distance (m) under which settled particles are snapped onto unchanged targets and stop
+        being updated (:data:`SETTLE_TOLERANCE`); 0 disables settling.
+    cache : bool
+        Whether the default compliance may use the on-disk cache.
+
+    Attributes
+    ----------
+    n_particles : int
+    n_vertices : int
+        Coarse vertices.
+    fixed : (n,) bool
+    particle_masses : (p,) float
+        kg.
+    """
+
+    def __init__(
+        self,
+        surfaces,
+        material: Material | None = None,
+        *,
+        fixed=None,
+        compliance=None,
+        mask_scale: float | None = 0.02,
+        mask=None,
+        particle_masses=None,
+        render_map=None,
+        integrator: str = "exact",
+        settle_tolerance: float = SETTLE_TOLERANCE,
+        cache: bool = True,
+    ):
+        material = Material.porcine_liver() if material is None else material
+        if not isinstance(material, Material):
+            raise TypeError(f"material must be a mjbem.Material, got {type(material).__name__}")
+        vertices, faces, positions, face, bary, fine, own_map = _surface_arrays(surfaces)
+        self.surfaces = surfaces
+        n, p = len(vertices), len(positions)
+        self.n_vertices, self.n_particles = n, p
+        self._coarse_vertices, self._coarse_faces = vertices, faces
+        self._particle_face, self._particle_bary = face, bary
+
+        self.fixed = self._fixed_mask(fixed, compliance, surfaces, n)
+        self._free = np.flatnonzero(~self.fixed)
+        self.compliance = self._compliance(compliance, material, cache)
+        self._fast_product = hasattr(self.compliance, "free_displacement")
+        self.mask = mask if mask is not None else self._default_mask(mask_scale)
+
+        B = barycentric_map(faces, face, bary, n)
+        self.barycentric_map = B
+        self._B_free = B[:, self._free].tocsr()
+        self.particle_masses = self._masses(particle_masses, material, B)
+        self._render_map = self._check_render_map(render_map if render_map is not None else own_map, fine)
+        self._fine_rest = None if fine is None else np.asarray(fine.vertices, dtype=float).copy()
+
+        # Rest state: the particle positions the surfaces give (read-only, never written).
+        self._rest = _as_readonly(positions.copy())
+        self._x = positions.copy()
+        self._v = np.zeros((p, 3))
+        self._targets = positions.copy()
+        self._load = np.zeros((n, 3))          # nodal forces on coarse vertices, before the mask
+        self._touched: list[np.ndarray] = []   # vertex ids written since the last clear
+        self._fixed_force = np.zeros(3)        # part of the load taken by the support (N)
+        self._free_force = np.zeros(3)         # part of the load carried elastically (N)
+        self._felt = np.zeros((1, 3))          # the free load filtered by the spring dynamics
+        self._felt_rate = np.zeros((1, 3))
+        self._time = 0.0
+
+        self.integrator = integrator
+        self.settle_tolerance = float(settle_tolerance)
+        if not (np.isfinite(self.settle_tolerance) and self.settle_tolerance >= 0):
+            raise ValueError(f"settle_tolerance must be finite and >= 0 m, got {settle_tolerance}")
+        self._material = material
+        self._build_springs()
+        self._dirty = False      # load changed since targets were computed
+        self._settled = True     # particles sit exactly on their targets with zero velocity
+        self._static_steps = 0   # steps since the load last changed
+        self._last_load = _NO_LOAD  # (indices, forces) on free vertices behind the targets
+
+        self._x_view, self._v_view = _as_readonly(self._x), _as_readonly(self._v)
+        self._targets_view = _as_readonly(self._targets)
+
+    # -----------------------------------------------------------------------------------------
+    # construction helpers
+    # -----------------------------------------------------------------------------------------
+
+    @staticmethod
+    def _fixed_mask(fixed, compliance, surfaces, n):
+        source = "fixed"
+        if fixed is None and compliance is not None and getattr(compliance, "fixed", None) is not None:
+            fixed, source = compliance.fixed, "compliance.fixed"
+        if fixed is None:
+            fixed, source = getattr(surfaces, "fixed", None), "surfaces.fixed"
+        if fixed is None:
+            raise ValueError(
+                "an organ must be held somewhere (a free body under traction has rigid-body "
+                "modes): pass fixed=(n,) bool over the coarse vertices"
+            )
+        fixed = np.asarray(fixed)
+        if fixed.dtype != bool or fixed.shape != (n,):
+            raise ValueError(f"{source} must be a boolean mask of shape ({n},); got {fixed.dtype} {fixed.shape}")
+        if not fixed.any() or fixed.all():
+            raise ValueError(f"{source} must hold some but not all of the {n} coarse vertices; "
+                             f"it holds {int(fixed.sum())}")
+        if compliance is not None and getattr(compliance, "fixed", None) is not None:
+            if not np.array_equal(np.asarray(compliance.fixed), fixed):
+                raise ValueError("fixed differs from the compliance's own fixed region")
+        return fixed.copy()
+
+    def _compliance(self, compliance, material, cache):
+        if compliance is None:
+            from .bem import Compliance
+
+            return Compliance.build(self._coarse_vertices, self._coarse_faces, self.fixed,
+                                    material.young_modulus, material.poisson_ratio, cache=cache)
+        nu = getattr(compliance, "poisson_ratio", None)
+        if nu is not None and not np.isclose(nu, material.poisson_ratio, rtol=0, atol=1e-12):
+            raise ValueError(f"compliance was built for poisson_ratio {nu}, the material has "
+                             f"{material.poisson_ratio}: rebuild it (nu cannot be rescaled)")
+        E = getattr(compliance, "young_modulus", None)
+        if E is not None and E != material.young_modulus:
+            compliance = compliance.with_young_modulus(material.young_modulus)
+        return compliance
+
+    def _default_mask(self, mask_scale):
+        if mask_scale is None:
+            return None
+        from .mask import PressureMask
+
+        return PressureMask(self._coarse_vertices, self._coarse_faces, scale=mask_scale,
+                            exclude=self.fixed)
+
+    def _masses(self, given, material, B):
+        p = self.n_particles
+        if given is not None:
+            m = np.broadcast_to(np.asarray(given, dtype=float), (p,)).copy()
+            if not (np.isfinite(m).all() and (m > 0).all()):
+                i = int(np.flatnonzero(~(np.isfinite(m) & (m > 0)))[0])
+                raise ValueError(f"particle_masses must be finite and > 0 kg; particle {i} has {m[i]}")
+            self._masses_given = True
+            return m
+        volume = _coarse_volume(self._coarse_vertices, self._coarse_faces)
+        if not volume > 0:
+            raise ValueError(f"the coarse mesh encloses volume {volume} m^3: it must be closed and "
+                             "outward-oriented to give the organ's mass")
+        self._masses_given = False
+        self.volume = volume
+        return material.density * volume * _particle_area_shares(self._coarse_vertices,
+                                                                 self._coarse_faces, B)
+
+    def _check_render_map(self, render_map, fine):
+        if render_map is None:
+            return None
+        R = render_map if sparse.issparse(render_map) else np.asarray(render_map, dtype=float)
+        if R.ndim != 2 or R.shape[1] != self.n_particles:
+            raise ValueError(f"render_map must be (r, {self.n_particles}); got {R.shape}")
+        if fine is not None and R.shape[0] != len(fine.vertices):
+            raise ValueError(f"render_map has {R.shape[0]} rows, the fine mesh {len(fine.vertices)} vertices")
+        return sparse.csr_matrix(R) if sparse.issparse(R) else R
+
+    def _build_springs(self):
+        m = self._material
+        self._springs = SpringLayer.from_rates(m.stiffness, m.damping, self.particle_masses,
+                                               integrator=self.integrator)
+        # The reaction filter: one unit-mass "particle" with the same rates (see reaction_force).
+        self._filter = SpringLayer.from_rates(m.stiffness, m.damping, 1.0, integrator=self.integrator)
+
+    # -----------------------------------------------------------------------------------------
+    # material
+    # -----------------------------------------------------------------------------------------
+
+    @property
+    def material(self) -> Material:
+        """The organ's :class:`Material`. Assigning a new one takes effect at the next step:
+        new spring rates and masses (density), ``E`` by rescaling the compliance (free); a new
+        Poisson ratio needs a new compliance and raises ``ValueError``."""
+        return self._material
+
+    @material.setter
+    def material(self, material: Material) -> None:
+        if not isinstance(material, Material):
+            raise TypeError(f"material must be a mjbem.Material, got {type(material).__name__}")
+        old = self._material
+        if material.poisson_ratio != old.poisson_ratio:
+            raise ValueError(f"poisson_ratio {old.poisson_ratio} -> {material.poisson_ratio} needs "
+                             "a new compliance operator: build a new Organ")
+        if material.young_modulus != old.young_modulus:
+            self.compliance = self.compliance.with_young_modulus(material.young_modulus)
+            self._dirty = True
+            self._last_load = None  # same load, new targets
+        if material.density != old.density and not self._masses_given:
+            self.particle_masses = self.particle_masses * (material.density / old.density)
+        self._material = material
+        self._build_springs()
+        self._settled = False
+        self._static_steps = 0
+
+    # -----------------------------------------------------------------------------------------
+    # loads
+    # -----------------------------------------------------------------------------------------
+
+    def _check_forces(self, forces) -> np.ndarray:
+        f = np.asarray(forces, dtype=float)
+        if f.ndim == 1:
+            f = f[None, :]
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise ValueError(f"forces must have shape (k, 3) (N); got {np.shape(forces)}")
+        bad = ~np.isfinite(f).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"forces must be finite; force {i} is {f[i].tolist()} "
+                             f"({int(bad.sum())} non-finite in all)")
+        return f
+
+    @staticmethod
+    def _check_indices(name, indices, k, size):
+        idx = np.asarray(indices)
+        if idx.ndim == 0:
+            idx = idx[None]
+        if idx.ndim != 1 or idx.shape[0] != k or not np.issubdtype(idx.dtype, np.integer):
+            raise ValueError(f"{name} must be ({k},) integers, one per force; got {np.shape(indices)} {idx.dtype}")
+        if k and (idx.min() < 0 or idx.max() >= size):
+            i = int(np.flatnonzero((idx < 0) | (idx >= size))[0])
+            raise ValueError(f"{name} must lie in [0, {size}); entry {i} is {int(idx[i])}")
+        return idx.astype(np.int64)
+
+    def _check_barycentric(self, barycentric, k):
+        w = np.asarray(barycentric, dtype=float)
+        if w.ndim == 1:
+            w = w[None, :]
+        if w.shape != (k, 3):
+            raise ValueError(f"barycentric must have shape ({k}, 3); got {np.shape(barycentric)}")
+        bad = ~np.isfinite(w).all(axis=1) | (np.abs(w.sum(axis=1) - 1.0) > BARYCENTRIC_TOLERANCE)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"barycentric coordinates must be finite and sum to 1; row {i} is {w[i].tolist()}")
+        return w
+
+    def _project(self, points, k):
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim == 1:
+            pts = pts[None, :]
+        if pts.shape != (k, 3):
+            raise ValueError(f"points must have shape ({k}, 3) (m); got {np.shape(points)}")
+        bad = ~np.isfinite(pts).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"points must be finite; point {i} is {pts[i].tolist()}")
+        import trimesh
+
+        mesh = trimesh.Trimesh(self._coarse_vertices, self._coarse_faces, process=False)
+        closest, _, tri = trimesh.proximity.closest_point(mesh, pts)
+        w = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], closest)
+        w = np.clip(w, 0.0, None)
+        return tri.astype(np.int64), w / w.sum(axis=1, keepdims=True)
+
+    def apply_forces(self, forces, *, particles=None, faces=None, barycentric=None, points=None,
+                     vertices=None) -> None:
+        """Add point forces to the organ's load; the load is held until :meth:`clear_forces`.
+
+        Give exactly one way to place the forces:
+
+        - ``particles``: particle indices; the force acts at the particle's rest point on its
+          coarse face;
+        - ``faces`` and ``barycentric``: coarse face indices and barycentric coordinates;
+        - ``points``: points (m), projected onto the rest coarse mesh (closest point);
+        - ``vertices``: coarse vertex indices.
+
+        Each force is split among its face's three coarse vertices by barycentric weight (this
+        conserves the total force and, to first order, its moment). Forces that land on held
+        vertices go straight into the support; the rest go through the pressure mask into the
+        compliance at the next :meth:`step`.
+
+        Parameters
+        ----------
+        forces : (k, 3) float or (3,) float
+            Forces on the organ (N), world frame.
+        particles : (k,) int, optional
+        faces : (k,) int, optional
+        barycentric : (k, 3) float, optional
+            Non-negative, rows summing to 1 (within :data:`BARYCENTRIC_TOLERANCE`).
+        points : (k, 3) float, optional
+        vertices : (k,) int, optional
+
+        Raises
+        ------
+        ValueError
+            A non-finite force (naming its index), wrong shapes, indices out of range, invalid
+            barycentric coordinates, or not exactly one placement.
+        """
+        f = self._check_forces(forces)
+        k = f.shape[0]
+        given = [name for name, value in (("particles", particles), ("faces", faces),
+                                          ("points", points), ("vertices", vertices))
+                 if value is not None]
+        if len(given) != 1:
+            raise ValueError(f"give exactly one of particles, faces (+barycentric), points, "
+                             f"vertices; got {given or 'none'}")
+        if (barycentric is not None) != (faces is not None):
+            raise ValueError("faces and barycentric go together")
+        if vertices is not None:
+            idx = self._check_indices("vertices", vertices, k, self.n_vertices)
+            self._add_nodal(idx, f)
+            return
+        if particles is not None:
+            pid = self._check_indices("particles", particles, k, self.n_particles)
+            tri, w = self._particle_face[pid], self._particle_bary[pid]
+        elif faces is not None:
+            tri = self._check_indices("faces", faces, k, len(self._coarse_faces))
+            w = self._check_barycentric(barycentric, k)
+        else:
+            tri, w = self._project(points, k)
+        corners = self._coarse_faces[tri].reshape(-1)
+        self._add_nodal(corners, (w[:, :, None] * f[:, None, :]).reshape(-1, 3))
+
+    def _add_nodal(self, idx: np.ndarray, f: np.ndarray) -> None:
+        if idx.size == 0:
+            return
+        np.add.at(self._load, idx, f)
+        self._touched.append(idx)
+        self._dirty = True
+
+    def clear_forces(self) -> None:
+        """Remove the whole load (the organ then recovers with its viscosity)."""
+        if self._touched:
+            touched = np.concatenate(self._touched)
+            self._load[touched] = 0.0
+            self._touched = []
+            self._dirty = True
+
+    @property
+    def load(self) -> tuple[np.ndarray, np.ndarray]:
+        """The current load as nodal forces on coarse vertices, before the mask.
+
+        Returns
+        -------
+        indices : (m,) int
+            Loaded coarse vertices.
+        forces : (m, 3) float
+            Their forces (N).
+        """
+        if not self._touched:
+            return np.zeros(0, np.int64), np.zeros((0, 3))
+        idx = np.unique(np.concatenate(self._touched))
+        return idx, self._load[idx].copy()
+
+    def forces_for_displacement(self, vertices, displacements) -> np.ndarray:
+        """Forces at a few free coarse vertices that put their targets at given displacements.
+
+        Solves the small capacitance system ``C_ss f = u - u_load`` (ArtDefo), where ``C_ss``
+        (3k x 3k) is the response at the vertices to forces at the vertices, through the mask
+        and the compliance, and ``u_load`` the displacement that the current load already gives
+        there. Adding the result with ``apply_forces(f, vertices=vertices)`` makes those targets
+        ``u`` exactly (a prescribed-displacement contact, e.g. a probe held at a depth). Cost:
+        ``3k`` compliance products and a ``3k`` solve; meant for a few vertices.
+
+        Parameters
+        ----------
+        vertices : (k,) int
+            Distinct, free coarse vertices.
+        displacements : (k, 3) float
+            Their target displacements from rest (m).
+
+        Returns
+        -------
+        forces : (k, 3) float
+            N.
+        """
+        u = self._check_forces(displacements)
+        k = u.shape[0]
+        idx = self._check_indices("vertices", vertices, k, self.n_vertices)
+        if len(np.unique(idx)) != k:
+            raise ValueError("vertices must be distinct")
+        if self.fixed[idx].any():
+            raise ValueError(f"vertices {idx[self.fixed[idx]].tolist()} are held: their "
+                             "displacement is zero whatever the force")
+        C = np.empty((3 * k, 3 * k))
+        for j in range(3 * k):
+            unit = np.zeros((k, 3))
+            unit[j // 3, j % 3] = 1.0
+            C[:, j] = self._free_response(idx, unit)[idx].reshape(-1)
+        current = self._free_response(*self.load)[idx] if self._touched else np.zeros((k, 3))
+        return np.linalg.solve(C, (u - current).reshape(-1)).reshape(k, 3)
+
+    def _free_response(self, idx, f) -> np.ndarray:
+        """(n, 3) coarse displacement of nodal forces on free vertices (mask, compliance)."""
+        keep = ~self.fixed[idx]
+        idx, f = idx[keep], f[keep]
+        if self.mask is not None and idx.size:
+            idx, f = self.mask.spread(idx, f)
+        return self.compliance.displacement(f, indices=idx)
+
+    # -----------------------------------------------------------------------------------------
+    # stepping
+    # -----------------------------------------------------------------------------------------
+
+    def _update_targets(self) -> None:
+        """Load -> mask -> compliance -> particle targets (only when the load changed)."""
+        self._dirty = False
+        self._static_steps = 0
+        if not self._touched:
+            self._fixed_force[:] = 0.0
+            self._free_force[:] = 0.0
+            if self._last_load is not None and self._last_load[0].size == 0 and self._settled:
+                return
+            self._settled = False
+            self._last_load = _NO_LOAD
+            self._targets[...] = self._rest
+            return
+        idx = np.unique(np.concatenate(self._touched))
+        self._touched = [idx]
+        f = self._load[idx]
+        held = self.fixed[idx]
+        self._fixed_force[:] = f[held].sum(axis=0)
+        idx, f = idx[~held], f[~held]
+        self._free_force[:] = f.sum(axis=0)
+        nonzero = np.any(f != 0.0, axis=1)
+        idx, f = idx[nonzero], f[nonzero]
+        if self._settled and self._last_load is not None and np.array_equal(idx, self._last_load[0]) \
+                and np.array_equal(f, self._last_load[1]):
+            return                              # same load as before: the targets stand
+        self._settled = False
+        self._last_load = (idx, f)
+        if idx.size == 0:
+            self._targets[...] = self._rest
+            return
+        if self.mask is not None:
+            idx, f = self.mask.spread(idx, f)
+        if self._fast_product:
+            u_free = self.compliance.free_displacement(idx, f).reshape(-1, 3)
+        else:
+            u_free = self.compliance.displacement(f, indices=idx)[self._free]
+        np.add(self._rest, self._B_free @ u_free, out=self._targets)
+
+    def step(self, dt: float) -> None:
+        """Advance the organ by ``dt`` seconds under its current load.
+
+        Recomputes the targets if the load changed, then moves every particle with the spring
+        layer (targets held constant over the step) and advances the reaction force. Skips the
+        spring update while the particles are settled on unchanged targets.
+
+        Parameters
+        ----------
+        dt : float
+            Step (s), > 0. Any size with the exact integrator.
+        """
+        dt = float(dt)
+        if not (np.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be finite and > 0 s, got {dt}")
+        self._time += dt
+        if self._dirty:
+            self._update_targets()
+        elif self._settled:
+            return
+        self._springs.step(self._x, self._v, self._targets, dt, out=(self._x, self._v))
+        free = self._free_force[None, :]
+        self._filter.step(self._felt, self._felt_rate, free, dt, out=(self._felt, self._felt_rate))
+        self._static_steps += 1
+        if self.settle_tolerance > 0 and self._static_steps % SETTLE_CHECK_INTERVAL == 0:
+            self._try_settle()
+
+    def _try_settle(self) -> None:
+        tol = self.settle_tolerance
+        if np.max(np.abs(self._v)) > tol * self._material.natural_frequency:
+            return
+        if np.max(np.abs(self._x - self._targets)) > tol:
+            return
+        self._x[...] = self._targets
+        self._v[...] = 0.0
+        self._felt[0] = self._free_force
+        self._felt_rate[...] = 0.0
+        self._settled = True
+
+    def reset(self) -> None:
+        """Restore the rest state exactly: rest positions (bit for bit), zero velocities, no
+        load, zero reaction, time 0. The material is kept."""
+        self._load[...] = 0.0
+        self._touched = []
+        self._x[...] = self._rest
+        self._v[...] = 0.0
+        self._targets[...] = self._rest
+        self._fixed_force[:] = 0.0
+        self._free_force[:] = 0.0
+        self._felt[...] = 0.0
+        self._felt_rate[...] = 0.0
+        self._time = 0.0
+        self._dirty = False
+        self._settled = True
+        self._static_steps = 0
+        self._last_load = _NO_LOAD
+
+    def get_state(self) -> OrganState:
+        """A copy of the full dynamic state (for :meth:`set_state`: replays are bit-identical)."""
+        return OrganState(
+            positions=self._x.copy(), velocities=self._v.copy(), targets=self._targets.copy(),
+            load=self._load.copy(), touched=[t.copy() for t in self._touched],
+            fixed_force=self._fixed_force.copy(), free_force=self._free_force.copy(),
+            felt=self._felt.copy(), felt_rate=self._felt_rate.copy(), time=self._time,
+            dirty=self._dirty, settled=self._settled, static_steps=self._static_steps,
+            last_load=self._last_load,
+        )
+
+    def set_state(self, state: OrganState) -> None:
+        """Restore a state taken with :meth:`get_state` on this organ."""
+        if state.positions.shape != self._x.shape or state.load.shape != self._load.shape:
+            raise ValueError("state belongs to an organ of another size")
+        self._x[...] = state.positions
+        self._v[...] = state.velocities
+        self._targets[...] = state.targets
+        self._load[...] = state.load
+        self._touched = [t.copy() for t in state.touched]
+        self._fixed_force[:] = state.fixed_force
+        self._free_force[:] = state.free_force
+        self._felt[...] = state.felt
+        self._felt_rate[...] = state.felt_rate
+        self._time = state.time
+        self._dirty, self._settled = state.dirty, state.settled
+        self._static_steps = state.static_steps
+        self._last_load = state.last_load
+
+    # -----------------------------------------------------------------------------------------
+    # outputs
+    # -----------------------------------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        """Simulated time since construction or :meth:`reset` (s)."""
+        return self._time
+
+    @property
+    def at_rest(self) -> bool:
+        """True when nothing loads the organ and its particles sit at rest on their rest
+        positions: :meth:`step` then costs almost nothing."""
+        return self._settled and not self._dirty and not self._touched_nonzero()
+
+    def _touched_nonzero(self) -> bool:
+        return bool(self._touched) and bool(np.any(self._load[np.concatenate(self._touched)] != 0.0))
+
+    @property
+    def settled(self) -> bool:
+        """True when the particles sit on unchanged targets with zero velocity (loaded or not)."""
+        return self._settled and not self._dirty
+
+    @property
+    def rest_positions(self) -> np.ndarray:
+        """(p, 3) float, read-only: the particles' rest positions (m)."""
+        return self._rest
+
+    @property
+    def particle_positions(self) -> np.ndarray:
+        """(p, 3) float, read-only view: current particle positions (m)."""
+        return self._x_view
+
+    @property
+    def particle_velocities(self) -> np.ndarray:
+        """(p, 3) float, read-only view: current particle velocities (m/s)."""
+        return self._v_view
+
+    @property
+    def particle_targets(self) -> np.ndarray:
+        """(p, 3) float, read-only view: the BEM target of every particle for the load at the
+        last step (m)."""
+        return self._targets_view
+
+    @property
+    def displacements(self) -> np.ndarray:
+        """(p, 3) float: particle displacements from rest (m), a new array."""
+        return self._x - self._rest
+
+    def render_vertices(self) -> np.ndarray:
+        """Deformed render (fine) mesh vertices, computed now through the kernel map.
+
+        Returns
+        -------
+        vertices : (r, 3) float
+            ``fine_rest + R @ (x - x_rest)`` (m).
+        """
+        if self._render_map is None or self._fine_rest is None:
+            raise ValueError("this organ has no render mesh and particle -> render map "
+                             "(surfaces.fine and its map, or render_map=...)")
+        if self._settled and not self._touched_nonzero():
+            return self._fine_rest.copy()
+        return self._fine_rest + self._render_map @ (self._x - self._rest)
+
+    @property
+    def reaction_force(self) -> np.ndarray:
+        """Total force the organ exerts on what loads it (N), world frame: ``(3,)``.
+
+        It is minus the elastic force that holds the particle surface in its current shape,
+        plus what the support takes directly::
+
+            reaction = -(F_felt + F_held)
+
+        ``F_held`` is the part of the load that landed on held vertices (the support pushes back
+        at once). ``F_felt`` is the rest of the load passed through the particles' own spring
+        dynamics: because every particle obeys the same linear ODE (rates per unit mass) and
+        its target is linear in the load, the particle displacements are exactly those the
+        BEM gives for the load ``F_felt`` (``x - x_rest = B Xi S F_felt`` for a load of fixed
+        shape), i.e. ``F_felt`` is the force the current, lagging shape of the organ stores
+        elastically. It is computed by the same integrator on one 3-vector: no compliance
+        inverse is needed.
+
+        In quasi-static equilibrium it is minus the applied load (Newton's third law). Under a
+        constant push it grows smoothly from 0 to that value as the organ creeps (the paper's
+        Fig. 9, chart 4: the least viscous organ reaches it fastest); after a release it decays
+        as the organ recovers. The viscous part of the contact force, ``m d v``, is not in it.
+        """
+        return -(self._felt[0] + self._fixed_force)
+
+    def spring_forces(self) -> np.ndarray:
+        """(p, 3) float: spring-damper force on every particle, ``m (k (x_t - x) - d v)`` (N)."""
+        m = self.particle_masses[:, None]
+        mat = self._material
+        return m * (mat.stiffness * (self._targets - self._x) - mat.damping * self._v)
+
+    def kinetic_energy(self) -> float:
+        """``sum 1/2 m |v|^2`` over the particles (J)."""
+        return 0.5 * float(np.einsum("i,ij,ij->", self.particle_masses, self._v, self._v))
+
+    @property
+    def mass(self) -> float:
+        """Total particle mass (kg)."""
+        return float(self.particle_masses.sum())
