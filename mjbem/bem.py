@@ -39,7 +39,7 @@ rows of the vertices that carry force.
 from __future__ import annotations
 
 import dataclasses
-import warnings
+import time
 
 import numpy as np
 import scipy.linalg
@@ -403,6 +403,8 @@ class Compliance:
     free : (n_free,) int
         Indices of the free vertices, in the order of the operator's rows.
     young_modulus, poisson_ratio : float
+    timings : dict or None
+        Precompute wall-clock seconds (``assembly_s``, ``solve_s``); None when loaded from cache.
     """
 
     def __init__(self, vertices, faces, fixed, unit_transposed, young_modulus, poisson_ratio):
@@ -416,6 +418,8 @@ class Compliance:
         self._unit_flat = unit_transposed.reshape(-1)
         self.young_modulus = float(young_modulus)
         self.poisson_ratio = float(poisson_ratio)
+        #: Precompute timings (``assembly_s``, ``solve_s``), or None when loaded from the cache.
+        self.timings = None
 
     # -- construction ------------------------------------------------------------------------
 
@@ -443,7 +447,7 @@ class Compliance:
         Compliance
         """
         vertices, faces, fixed, E, nu = _validated(vertices, faces, fixed, young_modulus, poisson_ratio)
-        unit = None
+        unit, timings = None, None
         if cache:
             from . import cache as disk
 
@@ -452,10 +456,12 @@ class Compliance:
             if hit is not None:
                 unit = hit[0]["unit_transposed"]
         if unit is None:
-            unit = _unit_compliance(vertices, faces, fixed, nu)
+            unit, timings = _unit_compliance(vertices, faces, fixed, nu)
             if cache:
                 disk.store(key, {"unit_transposed": unit}, {"n": len(vertices), "nu": float(nu)})
-        return cls(vertices, faces, fixed, unit, E, nu)
+        compliance = cls(vertices, faces, fixed, unit, E, nu)
+        compliance.timings = timings
+        return compliance
 
     def with_young_modulus(self, young_modulus: float) -> "Compliance":
         """The same operator for another Young's modulus (shares memory; no recomputation)."""
@@ -545,22 +551,37 @@ class Compliance:
 
 
 def _unit_compliance(vertices, faces, fixed, nu):
-    """``Xi^T`` for E = 1 Pa, float32 (3 n_free, 3 n_free): row 3 j + b = response to a unit force
-    along b at free vertex j."""
+    """``Xi^T`` for E = 1 Pa and the precompute timings.
+
+    Returns
+    -------
+    unit : (3 n_free, 3 n_free) float32
+        Row ``3 j + b``: displacements of the free vertices for a unit force along ``b`` at free
+        vertex ``j``.
+    timings : dict
+        ``assembly_s`` (H and G) and ``solve_s`` (LU factorisation and the solve for the free
+        vertices' columns), wall-clock seconds.
+    """
     from .progress import Progress
 
     n = len(vertices)
     corner_node, _ = traction_nodes(faces, fixed)
-    with Progress("BEM assembly", n) as bar:
+    with Progress("BEM precompute", n + 2) as bar:
+        start = time.perf_counter()
         H, G = assemble(vertices, faces, nu, corner_node, progress=bar.advance)
-    free = ~fixed
-    dof_free = np.repeat(free, 3)
-    A = _mixed_matrix(H, G, fixed)
-    rhs = G[:, : 3 * n][:, dof_free]
-    del H, G
-    lu = scipy.linalg.lu_factor(A, overwrite_a=True, check_finite=False)
-    X = scipy.linalg.lu_solve(lu, rhs, overwrite_b=True, check_finite=False)[dof_free]
+        assembled = time.perf_counter()
+        free = ~fixed
+        dof_free = np.repeat(free, 3)
+        A = _mixed_matrix(H, G, fixed)
+        rhs = G[:, : 3 * n][:, dof_free]
+        del H, G
+        lu = scipy.linalg.lu_factor(A, overwrite_a=True, check_finite=False)
+        bar.advance()
+        X = scipy.linalg.lu_solve(lu, rhs, overwrite_b=True, check_finite=False)[dof_free]
+        bar.advance()
+        solved = time.perf_counter()
     # X maps tau = t / mu on free vertices to u: divide by mu(E = 1) and by the lumped areas.
     mu = shear_modulus(1.0, nu)
     area = np.repeat(lumped_areas(vertices, faces)[free], 3)
-    return np.ascontiguousarray((X / (mu * area[None, :])).T, dtype=np.float32)
+    unit = np.ascontiguousarray((X / (mu * area[None, :])).T, dtype=np.float32)
+    return unit, {"assembly_s": assembled - start, "solve_s": solved - assembled}

@@ -19,6 +19,7 @@ Units: metres, seconds, newtons, kilograms; the material's ``stiffness`` (1/s^2)
 
 from __future__ import annotations
 
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
@@ -45,6 +46,11 @@ BARYCENTRIC_TOLERANCE = 1.0e-6
 
 
 _NO_LOAD = (np.zeros(0, np.int64), np.zeros((0, 3)))
+
+try:  # y += A X for CSR A and dense X, in place: SciPy's kernel behind csr @ dense.
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # pragma: no cover
+    _csr_matvecs = None
 
 
 class OrganState(SimpleNamespace):
@@ -217,6 +223,8 @@ class Organ:
         B = barycentric_map(faces, face, bary, n)
         self.barycentric_map = B
         self._B_free = B[:, self._free].tocsr()
+        self._B_free.sort_indices()
+        self._B_free.data = self._B_free.data.astype(np.float64)
         self.particle_masses = self._masses(particle_masses, material, B)
         self._render_map = self._check_render_map(render_map if render_map is not None else own_map, fine)
         self._fine_rest = None if fine is None else np.asarray(fine.vertices, dtype=float).copy()
@@ -240,6 +248,7 @@ class Organ:
             raise ValueError(f"settle_tolerance must be finite and >= 0 m, got {settle_tolerance}")
         self._material = material
         self._build_springs()
+        self._checked_dt = None  # last dt checked for RK2 stability
         self._dirty = False      # load changed since targets were computed
         self._settled = True     # particles sit exactly on their targets with zero velocity
         self._static_steps = 0   # steps since the load last changed
@@ -247,6 +256,38 @@ class Organ:
 
         self._x_view, self._v_view = _as_readonly(self._x), _as_readonly(self._v)
         self._targets_view = _as_readonly(self._targets)
+
+    @classmethod
+    def from_model(cls, model, material: Material | None = None, *, coarse_vertices=None,
+                   particle_density: float = 1.0, **kwargs) -> "Organ":
+        """An organ from a model folder of ``models/`` (:func:`mjbem.models.load`).
+
+        Parameters
+        ----------
+        model : str, path or mjbem.models.OrganModel
+            ``"liver"``, ``"kidney"``, a model folder, or a loaded model.
+        material : Material, optional
+            Default: the model's preset (``Material.porcine_liver()`` / ``porcine_kidney()``)
+            with the model's own ``young_modulus``, ``poisson_ratio`` and ``density``.
+        coarse_vertices, particle_density
+            Passed to :func:`mjbem.models.load` when ``model`` is a name or folder.
+        **kwargs
+            The other :class:`Organ` arguments (``mask_scale``, ``integrator``, ...).
+        """
+        if not hasattr(model, "surfaces"):
+            from .models import load
+
+            model = load(model, coarse_vertices=coarse_vertices, particle_density=particle_density)
+        if material is None:
+            spec = dict(getattr(model, "material", None) or {})
+            preset = spec.pop("preset", None)
+            material = getattr(Material, preset)() if preset in ("porcine_liver", "porcine_kidney") \
+                else Material()
+            fields = {k: spec[k] for k in ("young_modulus", "poisson_ratio", "density",
+                                           "stiffness", "damping") if k in spec}
+            material = material.replace(**fields) if fields else material
+        kwargs.setdefault("fixed", getattr(model, "fixed", None))
+        return cls(model.surfaces, material, **kwargs)
 
     # -----------------------------------------------------------------------------------------
     # construction helpers
@@ -360,6 +401,7 @@ class Organ:
             self.particle_masses = self.particle_masses * (material.density / old.density)
         self._material = material
         self._build_springs()
+        self._checked_dt = None
         self._settled = False
         self._static_steps = 0
 
@@ -563,32 +605,31 @@ class Organ:
     # -----------------------------------------------------------------------------------------
 
     def _update_targets(self) -> None:
-        """Load -> mask -> compliance -> particle targets (only when the load changed)."""
+        """Load -> mask -> compliance -> particle targets, when the load really changed.
+
+        A load equal (bit for bit) to the one behind the current targets, e.g. the same contact
+        forces cleared and applied again, keeps the targets and the settle count.
+        """
         self._dirty = False
-        self._static_steps = 0
-        if not self._touched:
+        if self._touched:
+            idx = np.unique(np.concatenate(self._touched))
+            self._touched = [idx]
+            f = self._load[idx]
+            held = self.fixed[idx]
+            self._fixed_force[:] = f[held].sum(axis=0)
+            idx, f = idx[~held], f[~held]
+            nonzero = np.any(f != 0.0, axis=1)
+            idx, f = idx[nonzero], f[nonzero]
+        else:
             self._fixed_force[:] = 0.0
-            self._free_force[:] = 0.0
-            if self._last_load is not None and self._last_load[0].size == 0 and self._settled:
-                return
-            self._settled = False
-            self._last_load = _NO_LOAD
-            self._targets[...] = self._rest
-            return
-        idx = np.unique(np.concatenate(self._touched))
-        self._touched = [idx]
-        f = self._load[idx]
-        held = self.fixed[idx]
-        self._fixed_force[:] = f[held].sum(axis=0)
-        idx, f = idx[~held], f[~held]
-        self._free_force[:] = f.sum(axis=0)
-        nonzero = np.any(f != 0.0, axis=1)
-        idx, f = idx[nonzero], f[nonzero]
-        if self._settled and self._last_load is not None and np.array_equal(idx, self._last_load[0]) \
-                and np.array_equal(f, self._last_load[1]):
-            return                              # same load as before: the targets stand
-        self._settled = False
+            idx, f = _NO_LOAD
+        last = self._last_load
+        if last is not None and np.array_equal(idx, last[0]) and np.array_equal(f, last[1]):
+            return                                   # same load: the targets stand
         self._last_load = (idx, f)
+        self._free_force[:] = f.sum(axis=0)
+        self._static_steps = 0
+        self._settled = False
         if idx.size == 0:
             self._targets[...] = self._rest
             return
@@ -598,7 +639,18 @@ class Organ:
             u_free = self.compliance.free_displacement(idx, f).reshape(-1, 3)
         else:
             u_free = self.compliance.displacement(f, indices=idx)[self._free]
-        np.add(self._rest, self._B_free @ u_free, out=self._targets)
+        self._map_to_targets(u_free)
+
+    def _map_to_targets(self, u_free) -> None:
+        """``targets = rest + B_free @ u_free`` without temporaries."""
+        B = self._B_free
+        if _csr_matvecs is None:  # pragma: no cover - private SciPy API moved
+            np.add(self._rest, B @ u_free, out=self._targets)
+            return
+        np.copyto(self._targets, self._rest)
+        u = np.ascontiguousarray(u_free, dtype=np.float64)
+        _csr_matvecs(B.shape[0], B.shape[1], 3, B.indptr, B.indices, B.data, u.reshape(-1),
+                     self._targets.reshape(-1))
 
     def step(self, dt: float) -> None:
         """Advance the organ by ``dt`` seconds under its current load.
@@ -616,9 +668,11 @@ class Organ:
         if not (np.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be finite and > 0 s, got {dt}")
         self._time += dt
+        if self.integrator == "rk2" and dt != self._checked_dt:
+            self._check_rk2(dt)
         if self._dirty:
             self._update_targets()
-        elif self._settled:
+        if self._settled:
             return
         self._springs.step(self._x, self._v, self._targets, dt, out=(self._x, self._v))
         free = self._free_force[None, :]
@@ -626,6 +680,18 @@ class Organ:
         self._static_steps += 1
         if self.settle_tolerance > 0 and self._static_steps % SETTLE_CHECK_INTERVAL == 0:
             self._try_settle()
+
+    def _check_rk2(self, dt: float) -> None:
+        self._checked_dt = dt
+        radius = self._springs.spectral_radius(dt)
+        if radius > 1.0:
+            warnings.warn(
+                f"rk2 is unstable at dt = {dt:g} s for k = {self._material.stiffness:g} 1/s^2, "
+                f"d = {self._material.damping:g} 1/s: the error grows by {radius:.6g} per step "
+                "(use integrator='exact', stable for any dt)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
 
     def _try_settle(self) -> None:
         tol = self.settle_tolerance

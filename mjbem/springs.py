@@ -330,6 +330,13 @@ class SpringLayer:
             self._cached_dt = dt
         return self._phi
 
+    def spectral_radius(self, dt: float) -> float:
+        """Largest ``|eigenvalue|`` of the one-step map over the particles: above 1 the error
+        grows without bound (RK2 beyond its stability limit); the exact map gives
+        ``exp(-slowest decay rate * dt) <= 1``."""
+        phi = self._coefficients_of(self._unique[0], self._unique[1], _check_dt(dt))
+        return float(np.abs(np.linalg.eigvals(phi)).max())
+
     def energy(self, positions, velocities, targets) -> np.ndarray:
         """Per-particle energy ``1/2 m |v|^2 + 1/2 k |x - x_t|^2`` (J).
 

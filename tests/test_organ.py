@@ -171,13 +171,14 @@ def test_placements_agree(surfaces, compliance):
         elif how == "faces":
             organ.apply_forces(force, faces=[face], barycentric=[w])
         elif how == "points":
-            organ.apply_forces(force, points=organ.rest_positions[p] * 1.01)  # just outside
+            outside = organ.rest_positions[p] + 1e-3 * surfaces.coarse.face_normals[face]
+            organ.apply_forces(force, points=outside)           # projects back onto p
         else:
             organ.apply_forces(w[:, None] * force, vertices=organ._coarse_faces[face])
         organ.step(DT)
         results.append(organ.particle_targets.copy())
     for other in results[1:]:
-        np.testing.assert_allclose(other, results[0], rtol=0, atol=1e-6 * RADIUS)
+        np.testing.assert_allclose(other, results[0], rtol=0, atol=1e-12 * RADIUS)
 
 
 def test_loads_accumulate_and_clear(organ):
@@ -220,7 +221,9 @@ def test_forces_for_displacement(organ):
     forces = organ.forces_for_displacement(vertices, wanted)
     organ.apply_forces(forces, vertices=vertices)
     u = organ._free_response(*organ.load)
-    np.testing.assert_allclose(u[vertices], wanted, rtol=1e-9, atol=1e-12)
+    # The operator is float32 (products accumulate in float32): superposing the two loads in one
+    # product agrees with the separate products to ~1e-7 of the displacement.
+    np.testing.assert_allclose(u[vertices], wanted, rtol=0, atol=1e-6 * np.abs(wanted).max())
     with pytest.raises(ValueError, match="held"):
         organ.forces_for_displacement(np.flatnonzero(organ.fixed)[:1], wanted[:1])
 
@@ -230,10 +233,18 @@ def test_forces_for_displacement(organ):
 # ---------------------------------------------------------------------------------------------
 
 
-def _fit(signal, dt):
-    from test_springs import fit_frequency_and_decay
-
-    return fit_frequency_and_decay(signal, dt)
+def _fit(s, dt):
+    """Angular frequency from zero crossings, decay rate from the log decrement of the maxima
+    (as in test_springs)."""
+    i = np.flatnonzero(np.sign(s[:-1]) != np.sign(s[1:]))
+    crossings = (i - s[i] / (s[i + 1] - s[i])) * dt
+    omega_d = np.pi / np.diff(crossings).mean()
+    j = np.flatnonzero((s[1:-1] > s[:-2]) & (s[1:-1] >= s[2:]) & (s[1:-1] > 0)) + 1
+    y0, y1, y2 = s[j - 1], s[j], s[j + 1]
+    offset = 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2)
+    peak = y1 - 0.25 * (y0 - y2) * offset
+    decay = -np.polyfit((j + offset) * dt, np.log(peak), 1)[0]
+    return omega_d, decay
 
 
 def test_free_vibration_after_release(surfaces, compliance):
@@ -246,7 +257,7 @@ def test_free_vibration_after_release(surfaces, compliance):
     organ.clear_forces()
     dt = 1e-3
     z = run(organ, 4.0, dt=dt, record=lambda o: o.displacements[p, 2])
-    w_fit, a_fit = _fit(np.r_[organ_initial := z[0], z], dt) if False else _fit(z, dt)
+    w_fit, a_fit = _fit(z, dt)
     assert w_fit == pytest.approx(material.damped_frequency, rel=FIT_RTOL)
     assert a_fit == pytest.approx(material.damping / 2, rel=FIT_RTOL)
 
@@ -366,11 +377,23 @@ def test_constant_load_settles_and_stops_updating(organ):
     assert not calls and organ.settled
 
 
+def test_reapplied_load_still_settles(organ):
+    """A coupling clears and re-applies its contact forces every step: an unchanged load must
+    not restart the settling (nor the BEM product)."""
+    p = top_particle(organ)
+    for _ in range(300):
+        organ.clear_forces()
+        organ.apply_forces([0.0, 0.0, -1.0], particles=p)
+        organ.step(0.05)
+    assert organ.settled
+    np.testing.assert_allclose(organ.reaction_force, [0.0, 0.0, 1.0], rtol=ROUNDING_RTOL)
+
+
 def test_particle_masses_from_density_and_volume(organ):
     volume = 4.0 / 3.0 * np.pi * RADIUS**3
-    # The polyhedron's volume is a bit below the sphere's (92 vertices: ~3 %).
     assert organ.mass == pytest.approx(1050.0 * organ.volume, rel=1e-12)
-    assert organ.volume == pytest.approx(volume, rel=0.05)
+    # The inscribed polyhedron (92 vertices) holds a bit less than the sphere: 5.9 %.
+    assert 0.9 * volume < organ.volume < volume
     assert (organ.particle_masses > 0).all()
 
 
@@ -431,3 +454,54 @@ def test_bad_construction(surfaces, compliance):
     organ = Organ(surfaces, compliance=compliance)
     with pytest.raises(ValueError, match="dt must be finite and > 0"):
         organ.step(-0.01)
+
+
+# ---------------------------------------------------------------------------------------------
+# with the real surfaces pipeline and model folders
+# ---------------------------------------------------------------------------------------------
+
+
+def test_on_surfaces_from_mesh():
+    """An OrganSurfaces from mjbem.surfaces (particles at rho = 2, its own render map)."""
+    from mjbem.shapes import organ_like
+    from mjbem.surfaces import from_mesh
+
+    v, f = organ_like(8, 0.15)
+    surfaces = from_mesh(trimesh.Trimesh(v, f, process=False), coarse_vertices=100,
+                         particle_density=2.0)
+    z = surfaces.coarse.vertices[:, 2]
+    organ = Organ(surfaces, fixed=z < z.min() + 0.2 * np.ptp(z), cache=False)
+    assert organ.n_particles == len(surfaces.particles)
+    p = top_particle(organ)
+    organ.apply_forces([0, 0, -1.0], particles=p)
+    run(organ, 12.0, dt=0.05)
+    expected = static_displacement(organ, p, [0, 0, -1.0])
+    assert np.abs(organ.displacements - expected).max() < STEADY_RTOL * np.abs(expected).max()
+    np.testing.assert_allclose(organ.render_vertices(),
+                               surfaces.render_vertices(organ.particle_positions), rtol=0, atol=1e-15)
+
+
+def test_from_model(tmp_path):
+    pytest.importorskip("skimage")
+    from mjbem.models import build
+
+    build("kidney", tmp_path / "kidney", small=True)
+    organ = Organ.from_model(tmp_path / "kidney", cache=False)
+    assert organ.material == Material.porcine_kidney()
+    assert organ.fixed.any() and not organ.fixed.all()
+    organ.apply_forces([0, 0, -0.5], particles=top_particle(organ))
+    run(organ, 0.2)
+    assert np.isfinite(organ.particle_positions).all() and organ.displacements.any()
+
+
+def test_rk2_warns_beyond_its_stability_limit(surfaces, compliance):
+    """Critically damped, k = 1e4 1/s^2: RK2 is stable for omega dt <= 2, i.e. dt <= 20 ms."""
+    material = Material(stiffness=1e4, damping=200.0)
+    organ = Organ(surfaces, material, compliance=compliance, integrator="rk2")
+    import warnings as _warnings
+
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("error")
+        organ.step(0.019)                       # omega dt = 1.9: fine, no warning
+    with pytest.warns(RuntimeWarning, match="rk2 is unstable at dt = 0.021 s"):
+        organ.step(0.021)

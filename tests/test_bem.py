@@ -1,0 +1,222 @@
+"""The BEM operator against exact solutions: Kelvin's field, rigid motions, reciprocity.
+
+Error measure throughout: relative L2 error of the free vertices' displacement,
+``|u - u_exact| / |u_exact|`` over the free rows.
+"""
+
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from mjbem import bem, shapes
+from mjbem.verification import kelvin_problem
+
+E = 1.0e5  # Pa
+POISSON_RATIOS = (0.0, 0.3, 0.45, 0.49, 0.5)
+FORCE = np.array([0.3, -0.5, 1.0])  # N, all components exercised
+#: Point-force sources about one body length (0.1 m) from the surface.
+SOURCE = {"sphere": np.array([0.03, 0.02, 0.15]), "organ": np.array([0.02, 0.03, 0.125])}
+#: Refinements for the convergence fit. The organ's geodesic frequency 3 (92 vertices) is not
+#: yet in the asymptotic range (its error is 10x the trend), so it starts at 5.
+FREQUENCIES = {"sphere": (3, 4, 5, 7), "organ": (5, 7, 9, 11)}
+
+
+def body(shape, frequency):
+    """Surface and held region: the quarter of the body with the smallest x."""
+    if shape == "sphere":
+        vertices, faces = shapes.geodesic_sphere(frequency, radius=0.05)
+    else:
+        vertices, faces = shapes.organ_like(frequency, size=0.1)
+    x = vertices[:, 0]
+    fixed = x < x.min() + 0.25 * np.ptp(x)
+    return vertices, faces, fixed
+
+
+def relative_error(u, u_exact, rows):
+    return np.linalg.norm(u[rows] - u_exact[rows]) / np.linalg.norm(u_exact[rows])
+
+
+@lru_cache(maxsize=None)
+def kelvin_error(shape, frequency, nu):
+    """(mean edge length (m), error) of the manufactured solution on one mesh."""
+    vertices, faces, fixed = body(shape, frequency)
+    u_exact, t_free = kelvin_problem(vertices, faces, fixed, SOURCE[shape], FORCE, E, nu)
+    u, t = bem.solve_mixed(vertices, faces, fixed, u_exact, t_free, E, nu)
+    assert np.isfinite(u).all() and np.isfinite(t).all()
+    np.testing.assert_array_equal(u[fixed], u_exact[fixed])
+    edges = vertices[faces] - vertices[np.roll(faces, 1, axis=1)]
+    return np.linalg.norm(edges, axis=2).mean(), relative_error(u, u_exact, ~fixed)
+
+
+@pytest.mark.parametrize("nu", POISSON_RATIOS)
+@pytest.mark.parametrize("shape", ["sphere", "organ"])
+def test_kelvin_convergence_order(shape, nu):
+    """Linear elements with smooth data converge at O(h^2). The fitted slope over four
+    refinements comes out 2.0-2.2 on the sphere and above 2 on the organ (whose coarsest mesh
+    is still pre-asymptotic); 1.8 leaves room for the fit's scatter but not for order 1."""
+    h, err = np.array([kelvin_error(shape, m, nu) for m in FREQUENCIES[shape]]).T
+    slope = np.polyfit(np.log(h), np.log(err), 1)[0]
+    assert slope > 1.8, f"{shape} nu={nu}: convergence order {slope:.2f}, errors {err}"
+    assert np.all(np.diff(err) < 0), f"{shape} nu={nu}: errors not decreasing: {err}"
+
+
+@pytest.mark.parametrize("nu", POISSON_RATIOS)
+def test_kelvin_figures_on_organ(nu):
+    """The issue's figures on the non-convex organ-like body: below 3e-3 at ~800 vertices and
+    below 1.5e-3 at ~1200, for every nu up to and including 0.5 (measured 1.0-1.8e-3 and
+    0.7-1.2e-3)."""
+    _, err_800 = kelvin_error("organ", 9, nu)  # 812 vertices
+    _, err_1200 = kelvin_error("organ", 11, nu)  # 1212 vertices
+    assert err_800 < 3e-3, f"nu={nu}: error {err_800:.2e} at 812 vertices (goal 3e-3)"
+    assert err_1200 < 1.5e-3, f"nu={nu}: error {err_1200:.2e} at 1212 vertices (goal 1.5e-3)"
+
+
+@pytest.mark.parametrize("nu", [0.3, 0.5])
+def test_rigid_motion_is_reproduced(nu):
+    """A rigid motion (translation + infinitesimal rotation) on the held part with zero traction
+    elsewhere moves the whole body rigidly, without tractions. Translations are exact by the
+    rigid-body identity (round-off only); a rotation is linear in position, which linear
+    elements represent exactly, but the quadrature of the kernels is not, so the rotational
+    part carries the discretisation error: measured 4e-4 of the motion at 492 vertices."""
+    vertices, faces, fixed = body("organ", 7)
+    rotation = np.array([0.02, -0.01, 0.03])  # rad (linearised)
+    translation = np.array([1e-3, -2e-3, 0.5e-3])  # m
+    center = vertices.mean(axis=0)
+    for motion, tol in ((translation + 0 * vertices, 1e-10), (np.cross(rotation, vertices - center), 2e-3)):
+        u, t = bem.solve_mixed(vertices, faces, fixed, motion, np.zeros_like(vertices), E, nu)
+        err = relative_error(u, motion, ~fixed)
+        # Traction scale of the motion if it were a strain of the same size: E |u| / L.
+        t_scale = E * np.abs(motion).max() / 0.1
+        t_err = np.abs(t[fixed]).max() / t_scale
+        assert err < tol, f"rigid motion error {err:.2e} (tolerance {tol})"
+        assert t_err < 10 * tol, f"reaction of a rigid motion {t_err:.2e} of E|u|/L"
+
+
+def test_compliance_reciprocity_improves_with_refinement():
+    """Betti: the exact compliance of a held body is symmetric. Collocation is not a Galerkin
+    method, so the discrete one is only nearly so; the asymmetry must be small (measured 0.9 %
+    at 812 vertices) and shrink with refinement."""
+    asym = []
+    for m in (5, 9):
+        vertices, faces, fixed = body("organ", m)
+        C = bem.Compliance.build(vertices, faces, fixed, E, 0.45, cache=False)
+        free = np.repeat(~fixed, 3)
+        S = C.matrix()[np.ix_(free, free)]
+        asym.append(np.linalg.norm(S - S.T) / np.linalg.norm(S))
+    assert asym[1] < 0.02, f"asymmetry {asym[1]:.3%} at 812 vertices"
+    assert asym[1] < asym[0], f"asymmetry does not shrink with refinement: {asym}"
+
+
+@pytest.fixture(scope="module")
+def compliance(tmp_path_factory):
+    import os
+
+    os.environ.setdefault("MJBEM_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+    vertices, faces, fixed = body("organ", 5)
+    return bem.Compliance.build(vertices, faces, fixed, E, 0.45)
+
+
+def test_compliance_matches_solve_mixed(compliance):
+    """Forces f_j on free vertices are the nodal tractions f_j / a_j (lumped areas): the
+    compliance must give the same displacement as the mixed solve with those tractions, to the
+    float32 storage precision (1e-6 relative)."""
+    rng = np.random.default_rng(3)
+    n = len(compliance.vertices)
+    forces = np.zeros((n, 3))
+    loaded = rng.choice(compliance.free, 7, replace=False)
+    forces[loaded] = rng.normal(size=(7, 3))
+    areas = bem.lumped_areas(compliance.vertices, compliance.faces)
+    u, _ = bem.solve_mixed(
+        compliance.vertices, compliance.faces, compliance.fixed, np.zeros((n, 3)),
+        forces / areas[:, None], E, 0.45,
+    )
+    u_c = compliance.displacement(forces)
+    assert np.abs(u_c[compliance.fixed]).max() == 0.0
+    np.testing.assert_allclose(u_c, u, rtol=0, atol=2e-6 * np.abs(u).max())
+
+
+def test_young_modulus_rescaling_is_exact(compliance):
+    rng = np.random.default_rng(4)
+    forces = rng.normal(size=(len(compliance.vertices), 3))
+    stiffer = compliance.with_young_modulus(4 * E)
+    assert stiffer._unit is compliance._unit  # shared, not recomputed
+    np.testing.assert_allclose(stiffer.displacement(forces), compliance.displacement(forces) / 4, rtol=1e-6)
+
+
+def test_sparse_and_dense_forms_agree(compliance):
+    rng = np.random.default_rng(5)
+    n = len(compliance.vertices)
+    idx = np.array([3, 40, 40, 100, int(np.flatnonzero(compliance.fixed)[0])])  # a repeat, a fixed one
+    f = rng.normal(size=(len(idx), 3))
+    dense = np.zeros((n, 3))
+    np.add.at(dense, idx, f)
+    sparse_u = compliance.displacement(f, indices=idx)
+    dense_u = compliance.displacement(dense)
+    np.testing.assert_allclose(sparse_u, dense_u, rtol=0, atol=1e-7 * np.abs(dense_u).max())
+    # float32 accumulation: ~1e-7 relative per term, summed over 5 loaded vertices.
+    reference = compliance.matrix() @ dense.ravel()
+    np.testing.assert_allclose(dense_u.ravel(), reference, rtol=0, atol=1e-6 * np.abs(reference).max())
+
+
+def test_cache_is_keyed_without_young_modulus(compliance, monkeypatch):
+    vertices, faces, fixed = compliance.vertices, compliance.faces, compliance.fixed
+    monkeypatch.setattr(bem, "_unit_compliance", lambda *a: pytest.fail("recomputed despite cache"))
+    again = bem.Compliance.build(vertices, faces, fixed, 3 * E, 0.45)
+    np.testing.assert_array_equal(again._unit, compliance._unit)
+    assert again.young_modulus == 3 * E
+
+
+def test_corrupt_cache_is_reported_and_recomputed(compliance):
+    from mjbem import cache
+
+    vertices, faces, fixed = compliance.vertices, compliance.faces, compliance.fixed
+    key = cache.cache_key("compliance", bem.METHOD_VERSION, vertices, faces, fixed, 0.45)
+    entry = cache.cache_dir() / key
+    npy = next(entry.glob("*.npy"))
+    data = bytearray(npy.read_bytes())
+    data[-5] ^= 0xFF
+    npy.write_bytes(bytes(data))
+    with pytest.warns(cache.CacheWarning):
+        rebuilt = bem.Compliance.build(vertices, faces, fixed, E, 0.45)
+    np.testing.assert_array_equal(rebuilt._unit, compliance._unit)
+
+
+def test_near_and_singular_integration_is_converged(monkeypatch):
+    """Matrix entries against a reference with far stricter near-field settings: subdividing
+    pairs within 2 face sizes and the 8x8 Duffy rule give entries good to ~1e-7 of the largest
+    block (the 7-point rule alone on near pairs stays at ~1e-3)."""
+    vertices, faces, fixed = body("organ", 4)
+    H, G = bem.assemble(vertices, faces, 0.3)
+    monkeypatch.setattr(bem, "NEAR_DISTANCE", 5.0)
+    monkeypatch.setattr(bem, "SUBDIVISION_TARGET", 16.0)
+    monkeypatch.setattr(bem, "DUFFY_ORDER", 24)
+    H_ref, G_ref = bem.assemble(vertices, faces, 0.3)
+    err_h = np.abs(H - H_ref).max() / np.abs(H_ref).max()
+    err_g = np.abs(G - G_ref).max() / np.abs(G_ref).max()
+    assert err_h < 1e-6 and err_g < 1e-6, f"H {err_h:.1e}, G {err_g:.1e}"
+
+
+def test_compiled_integrals_match_numpy_kernels():
+    """The fused compiled quadrature against the NumPy Kelvin kernels on one face."""
+    from mjbem import quadrature
+    from mjbem.kelvin import displacement_kernel, traction_kernel
+
+    vertices, faces, _ = body("sphere", 2)
+    n = len(vertices)
+    point, face = np.array([0]), np.array([int(np.flatnonzero((faces != 0).all(axis=1))[7])])
+    bary, weights = quadrature.dunavant7()
+    H = np.zeros((3 * n, 3 * n))
+    G = np.zeros((3 * n, 3 * n))
+    surface = bem._Surface.of(vertices, faces)
+    bem._integrate_pairs(surface, faces, 0.3, point, face, bary, weights, H, G)
+    tri = vertices[faces[face[0]]]
+    y = bary @ tri
+    d = y - vertices[0]
+    area, normal = surface.areas[face[0]], surface.normals[face[0]]
+    for a, j in enumerate(faces[face[0]]):
+        w = area * weights * bary[:, a]
+        U = np.einsum("q,qlk->lk", w, displacement_kernel(d, 0.3))
+        T = np.einsum("q,qlk->lk", w, traction_kernel(d, np.broadcast_to(normal, d.shape), 0.3))
+        np.testing.assert_allclose(G[0:3, 3 * j : 3 * j + 3], U, rtol=1e-12)
+        np.testing.assert_allclose(H[0:3, 3 * j : 3 * j + 3], T, rtol=1e-12)
