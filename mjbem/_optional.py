@@ -16,6 +16,7 @@ __all__ = ["require"]
 _DISTRIBUTIONS = {
     "skfem": "scikit-fem",
     "skimage": "scikit-image",
+    "fast_simplification": "fast-simplification",
 }
 
 

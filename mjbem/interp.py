@@ -38,6 +38,14 @@ reproduce affine fields, so they map positions as they map displacements).
     puts at least ``neighbours`` particles strictly inside. With normals given, particles
     facing away from the render vertex (the other side of a thin part of the organ) are not
     eligible; a vertex left with too few eligible particles falls back to all of them.
+
+    Bounded weights. The render vertices lie off the particle surface (the coarse mesh is a
+    chordal approximation of the fine one: up to ~1 mm for the liver model), while a small
+    neighbourhood on a gently curved surface has little depth in the normal direction; the
+    first-order weights then grow like (offset / depth). Where a row's Lebesgue constant
+    ``sum_j |phi_j|`` exceeds :data:`LEBESGUE_TARGET`, its neighbourhood is enlarged (more depth)
+    until it meets the target. On the liver model (23 880 render vertices): median 1.07, 99th
+    percentile 2.0, worst 2.5 with 1200 particles (rho 1); 1.28 / 2.4 / 3.6 with 3000 (rho 2.5).
 """
 
 from __future__ import annotations
@@ -54,6 +62,8 @@ __all__ = [
     "DEFAULT_NEIGHBOURS",
     "DEFAULT_SUPPORT",
     "MAX_NEIGHBOURS",
+    "LEBESGUE_TARGET",
+    "NEIGHBOUR_GROWTH",
     "NORMAL_COS_MIN",
     "COVARIANCE_RCOND",
 ]
@@ -64,13 +74,26 @@ BARYCENTRIC_ATOL = 1e-9
 #: Default ``k``: the radius of a render vertex is set by its k-th nearest particle.
 DEFAULT_NEIGHBOURS = 6
 
-#: Default ``support`` factor: ``h_i = support * d_k(i)``. With k = 6 and 1.5 about 12-14
+#: Default ``support`` factor: ``h_i = support * d_k(i)``. With k = 6 and 1.3 about 10
 #: particles of a uniform surface sampling fall inside ``h_i`` (nnz per row; the render map is
-#: a sparse mat-vec, its cost grows with nnz).
-DEFAULT_SUPPORT = 1.5
+#: a sparse mat-vec, its cost grows with nnz: ~0.55 ms for the liver's 23 880 render vertices
+#: and 1200 particles, ~0.7 ms with 3000 particles, 14 nnz per row).
+DEFAULT_SUPPORT = 1.3
 
 #: At most this many particles per render vertex (the nearest ones inside ``h_i``).
-MAX_NEIGHBOURS = 32
+MAX_NEIGHBOURS = 64
+
+#: Target of a row's Lebesgue constant ``sum_j |phi_j|`` (noise amplification; 1 for a convex
+#: mean). First-order weights grow where the render vertex sits off the particle surface by more
+#: than the neighbours' depth (the coarse mesh is a chordal approximation of the fine one, and
+#: denser particles shrink the neighbourhood): there the neighbourhood is enlarged.
+LEBESGUE_TARGET = 2.0
+
+#: Neighbourhood sizes tried, as multiples of ``neighbours``, while a row misses the target.
+NEIGHBOUR_GROWTH = (1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
+
+#: Render vertices processed per block (bounds the temporary arrays: ~block * 48 * 3 floats).
+_BLOCK = 16384
 
 #: A particle is eligible for a render vertex when their unit normals satisfy
 #: ``n_p . n_r > NORMAL_COS_MIN`` (the same side of the surface).
@@ -180,33 +203,35 @@ def _unit(v):
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
 
 
-def _neighbourhoods(particles, render, neighbours, support, particle_normals, render_normals):
-    """Candidate particles, distances and radii of every render vertex.
+def _candidates(particles, render, count, particle_normals, render_normals):
+    """The ``count`` nearest particles of every render vertex, and which of them face it.
 
-    Returns ``idx (r, m)``, ``dist (r, m)``, ``eligible (r, m)`` (inside the radius and on the
-    right side) and ``h (r,)``.
+    Returns ``idx (r, count)``, ``dist (r, count)`` sorted by distance, ``facing (r, count)``.
     """
-    m = min(MAX_NEIGHBOURS, particles.shape[0])
-    dist, idx = cKDTree(particles).query(render, k=m)
-    dist = dist.reshape(render.shape[0], m)
-    idx = idx.reshape(render.shape[0], m)
-    eligible = np.ones_like(dist, dtype=bool)
+    dist, idx = cKDTree(particles).query(render, k=count)
+    dist = dist.reshape(render.shape[0], count)
+    idx = idx.reshape(render.shape[0], count)
+    facing = np.ones_like(dist, dtype=bool)
     if particle_normals is not None:
         facing = np.einsum("rmk,rk->rm", particle_normals[idx], render_normals) > NORMAL_COS_MIN
-        enough = facing.sum(axis=1) >= neighbours
-        eligible[enough] = facing[enough]  # too few facing particles: fall back to all
-    # Distance to the k-th nearest eligible particle (candidates are sorted by distance).
-    rank = np.cumsum(eligible, axis=1)
-    kth = np.argmax(rank >= neighbours, axis=1)
+    return idx, dist, facing
+
+
+def _level_weights(idx, dist, facing, offsets, k, support, order):
+    """Weights of one neighbourhood size: the radius is ``support`` times the distance to the
+    k-th nearest eligible (facing) particle; too few facing particles: all are eligible."""
+    eligible = np.where((facing.sum(axis=1) >= k)[:, None], facing, True)
+    kth = np.argmax(np.cumsum(eligible, axis=1) >= k, axis=1)
     d_k = dist[np.arange(dist.shape[0]), kth]
     # A vertex that coincides with k particles would get h = 0: use the nearest nonzero distance.
-    tiny = d_k <= 0.0
-    if tiny.any():
-        positive = np.where(dist > 0.0, dist, np.inf).min(axis=1)
-        d_k = np.where(tiny, positive, d_k)
-    h = support * d_k
+    positive = np.where(dist > 0.0, dist, np.inf).min(axis=1)
+    h = support * np.where(d_k > 0.0, d_k, positive)
     eligible &= dist < h[:, None]
-    return idx, dist, eligible, h
+    weights = np.where(eligible, spiky_kernel(dist, h[:, None]), 0.0)
+    weights /= weights.sum(axis=1, keepdims=True)
+    if order == 1:
+        weights = np.where(eligible, _first_order(weights, offsets), 0.0)
+    return weights, eligible, h
 
 
 def _first_order(weights, offsets):
@@ -236,6 +261,35 @@ def _first_order(weights, offsets):
     return weights * (1.0 + np.einsum("rmk,rk->rm", centred, g))
 
 
+def _kernel_rows(particles, render, particle_normals, render_normals, neighbours, support, order,
+                 lebesgue_target):
+    """Weights, eligibility and radii of a block of render vertices (see :func:`kernel_map`)."""
+    count = min(MAX_NEIGHBOURS, particles.shape[0])
+    idx, dist, facing = _candidates(particles, render, count, particle_normals, render_normals)
+    offsets = particles[idx] - render[:, None, :] if order == 1 else None
+    levels = [neighbours]
+    if order == 1 and lebesgue_target is not None:
+        levels += sorted({min(count, int(round(neighbours * g))) for g in NEIGHBOUR_GROWTH} - {neighbours})
+    best_w = best_e = best_h = best_l = None
+    todo = np.arange(render.shape[0])
+    for k in levels:
+        sub = (idx[todo], dist[todo], facing[todo], None if offsets is None else offsets[todo])
+        w, e, h = _level_weights(*sub, k, support, order)
+        leb = np.abs(w).sum(axis=1)
+        if best_w is None:
+            best_w, best_e, best_h, best_l = w, e, h, leb
+        else:
+            better = leb < best_l[todo]
+            rows = todo[better]
+            best_w[rows], best_e[rows], best_h[rows], best_l[rows] = w[better], e[better], h[better], leb[better]
+        if lebesgue_target is None:
+            break
+        todo = todo[best_l[todo] > lebesgue_target]
+        if todo.size == 0:
+            break
+    return idx, best_w, best_e, best_h
+
+
 def kernel_map(
     particle_rest,
     render_rest,
@@ -245,6 +299,7 @@ def kernel_map(
     order: int = 1,
     particle_normals=None,
     render_normals=None,
+    lebesgue_target: float | None = LEBESGUE_TARGET,
     return_radius: bool = False,
 ):
     """Particle -> render-vertex interpolation matrix with the spiky kernel (eqs. 17-18).
@@ -267,6 +322,11 @@ def kernel_map(
     particle_normals, render_normals : (p, 3) and (r, 3) float, optional
         Unit outward normals; when both are given, particles facing away from a render vertex
         are left out of its neighbourhood (see :data:`NORMAL_COS_MIN`).
+    lebesgue_target : float or None
+        ``order=1`` only: where a row's Lebesgue constant ``sum_j |phi_j|`` (its worst-case
+        amplification of particle noise; 1 for a convex mean) exceeds this, the neighbourhood
+        grows (``k`` times :data:`NEIGHBOUR_GROWTH`) and the smallest one reaching the target,
+        or else the one with the smallest constant, is kept. ``None``: fixed ``k``.
     return_radius : bool
         Also return the support radius of each render vertex.
 
@@ -296,6 +356,8 @@ def kernel_map(
         raise ValueError(f"need at least neighbours={neighbours} particles; got {particles.shape[0]}")
     if not (np.isfinite(support) and support > 1.0):
         raise ValueError(f"support must be a finite factor > 1 (h = support * d_k); got {support!r}")
+    if lebesgue_target is not None and not (np.isfinite(lebesgue_target) and lebesgue_target >= 1.0):
+        raise ValueError(f"lebesgue_target must be >= 1 (or None); got {lebesgue_target!r}")
     if (particle_normals is None) != (render_normals is None):
         raise ValueError("give both particle_normals and render_normals, or neither")
     if particle_normals is not None:
@@ -304,15 +366,18 @@ def kernel_map(
         if particle_normals.shape[0] != particles.shape[0] or render_normals.shape[0] != render.shape[0]:
             raise ValueError("normals must have one row per particle / render vertex")
 
-    idx, dist, eligible, h = _neighbourhoods(particles, render, neighbours, support,
-                                             particle_normals, render_normals)
-    weights = np.where(eligible, spiky_kernel(dist, h[:, None]), 0.0)
-    weights /= weights.sum(axis=1, keepdims=True)
-    if order == 1:
-        offsets = particles[idx] - render[:, None, :]
-        weights = np.where(eligible, _first_order(weights, offsets), 0.0)
-    rows = np.broadcast_to(np.arange(render.shape[0])[:, None], idx.shape)
-    W = sp.csr_matrix((weights[eligible], (rows[eligible], idx[eligible])),
+    rows, cols, vals, radii = [], [], [], []
+    for start in range(0, render.shape[0], _BLOCK):
+        block = slice(start, start + _BLOCK)
+        idx, w, e, h = _kernel_rows(particles, render[block], particle_normals,
+                                    None if render_normals is None else render_normals[block],
+                                    neighbours, support, order, lebesgue_target)
+        r, c = np.nonzero(e)
+        rows.append(r + start)
+        cols.append(idx[r, c])
+        vals.append(w[r, c])
+        radii.append(h)
+    W = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                       shape=(render.shape[0], particles.shape[0]))
     W.sort_indices()
-    return (W, h) if return_radius else W
+    return (W, np.concatenate(radii)) if return_radius else W

@@ -230,7 +230,7 @@ _KIDNEY = OrganSpec(
         {"kind": "ball", "centre": [-0.03, 0.0, 0.003], "radius": 0.02,
          "name": "renal hilum (renal artery, vein and ureter)"},
         {"kind": "halfspace", "point": [0.0, 0.0, 0.0], "direction": [0.0, 0.0, -1.0],
-         "normal": [0.0, 0.0, -1.0], "min_cos": 0.8,
+         "normal": [0.0, 0.0, -1.0], "min_cos": 0.9,
          "name": "posterior surface (lies on psoas and quadratus lumborum)"},
     ],
     fixed_description=(
@@ -301,7 +301,7 @@ def fixed_vertices(vertices, faces, rule) -> np.ndarray:
     vertices : (n, 3) float
         Mesh vertices (m) in the organ frame.
     faces : (f, 3) int
-        Outward triangles (for the vertex normals, area-weighted).
+        Outward triangles (for the vertex normals: area-weighted face normals).
     rule : list of dict
         Union of regions. Each region has a ``kind`` and its parameters (m):
 
@@ -320,7 +320,7 @@ def fixed_vertices(vertices, faces, rule) -> np.ndarray:
     """
     v = np.asarray(vertices, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
-    normals = trimesh.Trimesh(v, f, process=False).vertex_normals
+    normals = _surfaces._vertex_normals(v, f)
     held = np.zeros(v.shape[0], dtype=bool)
     for region in rule:
         kind = region.get("kind")
@@ -456,13 +456,20 @@ def build(name: str, out_dir, *, small: bool = False, coarse_vertices: int | Non
             "count": int(held.sum()),
             "vertices": np.flatnonzero(held).tolist(),
         },
-        "timings_s": {"volume": round(t_volume, 3), "from_volume": round(t_surfaces, 3),
-                      **{k: round(v, 3) for k, v in surf.timings.items()}},
         "generator": "python -m mjbem.models" + (" --small" if small else ""),
     }
-    (out / "organ.json").write_text(json.dumps(meta, indent=1) + "\n")
+    (out / "organ.json").write_text(_json(meta))
     (out / "README.md").write_text(_readme(spec, meta))
-    return meta
+    # Timings vary from run to run: returned, not written (the files stay reproducible).
+    return {**meta, "timings_s": {"volume": t_volume, "from_volume": t_surfaces, **surf.timings}}
+
+
+def _json(meta: dict) -> str:
+    """Indented JSON with the (long) vertex index list kept on one line."""
+    listed = meta["fixed"]["vertices"]
+    marker = "@@FIXED_VERTICES@@"
+    text = json.dumps({**meta, "fixed": {**meta["fixed"], "vertices": marker}}, indent=1)
+    return text.replace(json.dumps(marker), json.dumps(listed)) + "\n"
 
 
 def _readme(spec: OrganSpec, meta: dict) -> str:
@@ -489,7 +496,8 @@ isotropic coarse remesh).
 | volume (L) | {1000 * meta['volume_m3']:.3f} (voxels: {1000 * meta['voxel_volume_m3']:.3f}) |
 | mass at {meta['material']['density']:g} kg/m^3 (kg) | {meta['mass_kg']:.3f} |
 | fine mesh | {fine['n_vertices']} vertices, {fine['n_faces']} faces |
-| coarse mesh | {coarse['n_vertices']} vertices, {coarse['n_faces']} faces, min angle {coarse['min_angle_deg']:.1f} deg |
+| coarse mesh | {coarse['n_vertices']} vertices, {coarse['n_faces']} faces |
+| coarse minimum angle (deg) | {coarse['min_angle_deg']:.1f} |
 | coarse mean edge (mm) | {1000 * coarse['mean_edge']:.2f} |
 | coarse to fine max distance (mm) | {1000 * meta['coarse_max_deviation_m']:.2f} |
 
@@ -593,7 +601,8 @@ def main(argv=None) -> int:
         c = meta["coarse"]
         print(f"{name}: fine {meta['fine']['n_vertices']} vertices, coarse {c['n_vertices']} vertices "
               f"(min angle {c['min_angle_deg']:.1f} deg), volume {1000 * meta['volume_m3']:.3f} L, "
-              f"fixed {meta['fixed']['count']} vertices, {time.perf_counter() - start:.1f} s")
+              f"fixed {meta['fixed']['count']} vertices, from_volume {meta['timings_s']['from_volume']:.2f} s, "
+              f"total {time.perf_counter() - start:.1f} s")
     return 0
 
 

@@ -1,14 +1,16 @@
 """An organ's three surfaces (Zhu & Gu 2012, section 2): fine render mesh, coarse physics mesh,
 particle surface, and the sparse maps between them.
 
-Two entry points build an :class:`OrganSurfaces`:
+Two entry points build an :class:`OrganSurfaces` (and :func:`read_volume` reads a segmentation
+from a NIfTI file or a DICOM series, optional extra ``image``):
 
 :func:`from_volume` (a segmentation, the paper's pipeline)
     largest connected component, internal cavities filled -> marching cubes (scikit-image) ->
     fine render mesh smoothed without shrinking (Taubin lambda/mu) -> coarse physics mesh at the
     requested vertex count with well-shaped triangles (quadric decimation, then isotropic
     remeshing: split / collapse / valence and angle flips / tangential relaxation, every vertex
-    projected back onto the fine surface) -> particles sampled on the coarse mesh -> maps.
+    projected back onto the fine surface; then offset along its normals so that it encloses
+    the fine mesh's volume) -> particles sampled on the coarse mesh -> maps.
 
 :func:`from_mesh` (a surface mesh the user already has: STL, OBJ, PLY, or a ``trimesh.Trimesh``)
     repaired only where that is safe (duplicate vertices merged, repeated-index and duplicate
@@ -20,8 +22,9 @@ Coordinates are metres throughout. Results are deterministic: the same input and
 the same arrays, bit for bit (no unseeded randomness; particle sampling uses ``seed``).
 
 Coarse-mesh quality: on the synthetic liver and kidney of ``models/`` the remesher reaches a
-minimum triangle angle of about 40 degrees at 800-3000 vertices (:attr:`MeshQuality.min_angle_deg`
-reports it; a warning is issued below :data:`MIN_ANGLE_TARGET_DEG`).
+minimum triangle angle of 38-44 degrees at 300-3000 vertices (27 degrees for the kidney at 200
+vertices, where the hilum is only a few edges wide); :attr:`MeshQuality.min_angle_deg` reports
+it, and a warning is issued below :data:`MIN_ANGLE_TARGET_DEG`.
 """
 
 from __future__ import annotations
@@ -47,6 +50,8 @@ from .meshcheck import check_surface, signed_volume
 __all__ = [
     "OrganSurfaces",
     "ParticleSurface",
+    "Volume",
+    "read_volume",
     "MeshQuality",
     "from_volume",
     "from_mesh",
@@ -78,6 +83,9 @@ DEFAULT_SMOOTHING_ITERATIONS = 30
 
 #: A voxel larger than this (m) is taken for a unit mistake (millimetres given as metres).
 MAX_VOXEL_SIZE = 0.05
+
+#: ``direction`` must be orthonormal to this tolerance (``|D^T D - I|``).
+DIRECTION_ATOL = 1e-6
 
 #: Isotropic remeshing (Botsch & Kobbelt 2004): split edges longer than ``4/3 L``, collapse
 #: edges shorter than ``4/5 L``, ``L`` the target edge length of the requested vertex count.
@@ -259,6 +267,28 @@ class OrganSurfaces:
         return dataclasses.replace(self, particles=particles, particle_map=pmap, render_map=rmap)
 
 
+@dataclass(frozen=True, eq=False)
+class Volume:
+    """A voxel volume with its geometry, as read by :func:`read_volume`.
+
+    Attributes
+    ----------
+    data : (n0, n1, n2) int or bool array
+        Labels (or a mask) in the file's own axis order.
+    spacing : (3,) float
+        Voxel size along the three array axes (m).
+    origin : (3,) float
+        World position of the centre of voxel ``(0, 0, 0)`` (m).
+    direction : (3, 3) float
+        Orthonormal; column ``a`` is the world direction of array axis ``a``.
+    """
+
+    data: np.ndarray
+    spacing: np.ndarray
+    origin: np.ndarray
+    direction: np.ndarray
+
+
 # --------------------------------------------------------------------------------------------
 # public entry points
 # --------------------------------------------------------------------------------------------
@@ -266,13 +296,14 @@ class OrganSurfaces:
 
 def from_volume(
     mask,
-    spacing,
+    spacing=None,
     coarse_vertices: int = DEFAULT_COARSE_VERTICES,
     *,
     label=None,
     particle_density: float = 1.0,
     axes: str = "xyz",
     origin=(0.0, 0.0, 0.0),
+    direction=None,
     smoothing_iterations: int = DEFAULT_SMOOTHING_ITERATIONS,
     fine_vertices: int | None = None,
     match_volume: bool = True,
@@ -284,11 +315,13 @@ def from_volume(
 
     Parameters
     ----------
-    mask : (n0, n1, n2) bool or int array
+    mask : (n0, n1, n2) bool or int array, or Volume
         Segmentation. Boolean: the organ is ``True``. Integer: the organ is ``mask == label``;
-        with ``label=None`` the array must hold a single nonzero label.
+        with ``label=None`` the array must hold a single nonzero label. A :class:`Volume` (from
+        :func:`read_volume`: NIfTI, DICOM series) brings its spacing, origin and direction.
     spacing : float or (3,) float
-        Voxel size along the array axes ``(n0, n1, n2)`` in **metres** (CT: ~0.5e-3 to 5e-3).
+        Voxel size along the array axes ``(n0, n1, n2)`` in **metres** (CT: ~0.5e-3 to 5e-3);
+        required unless ``mask`` is a Volume.
     coarse_vertices : int
         Vertex count of the coarse physics mesh (reached exactly).
     label : int, optional
@@ -302,6 +335,12 @@ def from_volume(
         ``(x, y, z)``.
     origin : (3,) float
         World position (m, x y z) of the centre of voxel ``(0, 0, 0)``.
+    direction : (3, 3) float, optional
+        Orthonormal matrix whose column ``a`` is the world direction of array axis ``a`` (the
+        rotation part of a NIfTI affine or of DICOM's ImageOrientationPatient; see
+        :func:`read_volume`): voxel ``(i, j, k)`` is at ``origin + direction @ ((i, j, k) *
+        spacing)``. Default: array axes along x, y, z (``axes="xyz"``) or z, y, x
+        (``axes="zyx"``). Given in the array's own axis order.
     smoothing_iterations : int
         Taubin lambda/mu pairs applied to the marching-cubes surface (0: none).
     fine_vertices : int, optional
@@ -328,13 +367,19 @@ def from_volume(
     """
     timings = {}
     start = time.perf_counter()
-    solid, spacing, origin = _prepare_volume(mask, spacing, label, axes, origin)
+    if isinstance(mask, Volume):
+        if spacing is not None:
+            raise ValueError("a Volume brings its own spacing: do not pass spacing as well")
+        mask, spacing, origin, direction = mask.data, mask.spacing, mask.origin, mask.direction
+    elif spacing is None:
+        raise ValueError("spacing (m per voxel) is required for an array mask")
+    solid, spacing, origin, direction = _prepare_volume(mask, spacing, label, axes, origin, direction)
     solid = _largest_component_filled(solid)
     voxel_volume = float(solid.sum() * np.prod(spacing))
     timings["volume"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    vertices, faces = _marching_cubes(solid, spacing, origin)
+    vertices, faces = _marching_cubes(solid, spacing, origin, direction)
     vertices = taubin_smooth(vertices, faces, smoothing_iterations)
     if fine_vertices is not None:
         euler = vertices.shape[0] - faces.shape[0] // 2
@@ -484,8 +529,8 @@ def _density(rho) -> float:
     return rho
 
 
-def _prepare_volume(mask, spacing, label, axes, origin):
-    """Checked boolean volume in (x, y, z) axis order, spacing (3,) and origin (3,) in metres."""
+def _prepare_volume(mask, spacing, label, axes, origin, direction=None):
+    """Checked boolean volume, spacing (3,), origin (3,) in metres and direction (3, 3)."""
     arr = np.asarray(mask)
     if arr.ndim != 3:
         raise ValueError(f"mask must be a 3-D voxel array; got shape {arr.shape}")
@@ -526,12 +571,19 @@ def _prepare_volume(mask, spacing, label, axes, origin):
     org = np.asarray(origin, dtype=float)
     if org.shape != (3,) or not np.isfinite(org).all():
         raise ValueError(f"origin must be 3 finite numbers (m); got {origin!r}")
+    rot = np.eye(3) if direction is None else np.asarray(direction, dtype=float)
+    if rot.shape != (3, 3) or not np.isfinite(rot).all() or np.abs(rot.T @ rot - np.eye(3)).max() > DIRECTION_ATOL:
+        raise ValueError(
+            "direction must be an orthonormal 3 x 3 matrix (columns: world directions of the array "
+            f"axes); got {direction!r}"
+        )
     if axes == "zyx":
         solid = solid.transpose(2, 1, 0)
         sp_ = sp_[::-1]
+        rot = np.eye(3) if direction is None else rot[:, ::-1]
     elif axes != "xyz":
         raise ValueError(f"axes must be 'xyz' or 'zyx'; got {axes!r}")
-    return np.ascontiguousarray(solid, dtype=bool), sp_.copy(), org
+    return np.ascontiguousarray(solid, dtype=bool), sp_.copy(), org, rot
 
 
 # --------------------------------------------------------------------------------------------
@@ -549,13 +601,16 @@ def _largest_component_filled(solid: np.ndarray) -> np.ndarray:
     return ndimage.binary_fill_holes(solid, structure=_CONNECTIVITY_6)
 
 
-def _marching_cubes(solid, spacing, origin):
+def _marching_cubes(solid, spacing, origin, direction=None):
     """Outward-oriented marching-cubes surface of a boolean volume (level 0.5), in metres."""
     measure = require("skimage.measure", "image")
     padded = np.pad(solid.astype(np.float32), 1)
     vertices, faces, _, _ = measure.marching_cubes(padded, level=0.5, spacing=tuple(spacing),
                                                    allow_degenerate=False)
-    vertices = vertices.astype(np.float64) + (origin - spacing)
+    vertices = vertices.astype(np.float64) - spacing  # undo the padding
+    if direction is not None:
+        vertices = vertices @ np.asarray(direction).T
+    vertices += origin
     faces = faces.astype(np.int64)
     if signed_volume(vertices, faces) < 0.0:
         faces = faces[:, ::-1].copy()
@@ -617,6 +672,119 @@ def taubin_smooth(vertices, faces, iterations: int = DEFAULT_SMOOTHING_ITERATION
 
 
 # --------------------------------------------------------------------------------------------
+# medical image files (optional extra "image": nibabel, pydicom)
+# --------------------------------------------------------------------------------------------
+
+#: NIfTI spatial units to metres; "unknown" is read as millimetres (the NIfTI convention).
+_NIFTI_UNITS = {"meter": 1.0, "mm": 1e-3, "micron": 1e-6, "unknown": 1e-3}
+_MM = 1e-3
+#: DICOM slices must be evenly spaced within this fraction of the median spacing.
+SLICE_SPACING_RTOL = 0.01
+
+
+def read_volume(path) -> Volume:
+    """Read a segmentation from a NIfTI file or a DICOM series.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        ``.nii`` / ``.nii.gz`` file (nibabel), or a folder holding one DICOM series of a label
+        map (pydicom; one file per slice, sorted by ImagePositionPatient).
+
+    Returns
+    -------
+    Volume
+        Labels in the file's axis order with spacing, origin (m, the file's world frame: RAS
+        for NIfTI, LPS for DICOM) and direction; pass it to :func:`from_volume`.
+
+    Raises
+    ------
+    ValueError
+        Missing path, non-integer voxel values, inconsistent or unevenly spaced DICOM slices.
+    ImportError
+        nibabel or pydicom missing (``pip install 'mjbem[image]'``).
+    """
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        return _read_dicom_series(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"no such file or folder: {path!r}")
+    if path.endswith((".nii", ".nii.gz")):
+        return _read_nifti(path)
+    raise ValueError(f"unknown volume format {path!r}: expected .nii, .nii.gz or a DICOM folder")
+
+
+def _labels(data, source):
+    data = np.asarray(data)
+    if data.ndim == 4 and data.shape[3] == 1:
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise ValueError(f"{source}: expected a 3-D volume, got shape {data.shape}")
+    if data.dtype == np.bool_ or np.issubdtype(data.dtype, np.integer):
+        return data
+    if not np.isfinite(data).all() or (data != np.round(data)).any():
+        raise ValueError(f"{source}: voxel values are not integer labels (an image, not a segmentation?)")
+    return data.astype(np.int32)
+
+
+def _split_affine(linear):
+    spacing = np.linalg.norm(linear, axis=0)
+    if (spacing <= 0).any():
+        raise ValueError("the volume's affine has a zero-length axis")
+    return spacing, linear / spacing
+
+
+def _read_nifti(path) -> Volume:
+    nib = require("nibabel", "image")
+    image = nib.load(path)
+    unit = _NIFTI_UNITS.get(image.header.get_xyzt_units()[0] or "unknown", _MM)
+    affine = np.asarray(image.affine, dtype=float)
+    spacing, direction = _split_affine(affine[:3, :3])
+    return Volume(_labels(np.asanyarray(image.dataobj), path), spacing * unit, affine[:3, 3] * unit, direction)
+
+
+def _read_dicom_series(folder) -> Volume:
+    pydicom = require("pydicom", "image")
+    slices = []
+    for name in sorted(os.listdir(folder)):
+        file = os.path.join(folder, name)
+        if not os.path.isfile(file):
+            continue
+        try:
+            ds = pydicom.dcmread(file)
+        except pydicom.errors.InvalidDicomError:
+            continue
+        if "PixelData" in ds:
+            slices.append(ds)
+    if not slices:
+        raise ValueError(f"no DICOM image slices in {folder!r}")
+    first = slices[0]
+    orientation = np.asarray(first.ImageOrientationPatient, dtype=float)
+    row_dir, col_dir = orientation[:3], orientation[3:]
+    normal = np.cross(row_dir, col_dir)
+    for ds in slices:
+        same = (np.allclose(np.asarray(ds.ImageOrientationPatient, dtype=float), orientation, atol=1e-6)
+                and (ds.Rows, ds.Columns) == (first.Rows, first.Columns)
+                and np.allclose(np.asarray(ds.PixelSpacing, dtype=float), np.asarray(first.PixelSpacing, dtype=float)))
+        if not same:
+            raise ValueError(f"{folder!r}: slices differ in orientation, size or pixel spacing (more than one series?)")
+    position = np.array([np.asarray(ds.ImagePositionPatient, dtype=float) for ds in slices])
+    order = np.argsort(position @ normal, kind="stable")
+    along = (position @ normal)[order]
+    gaps = np.diff(along)
+    if len(slices) < 2 or (gaps <= 0).any():
+        raise ValueError(f"{folder!r}: need at least two slices at distinct positions")
+    step = float(np.median(gaps))
+    if np.abs(gaps - step).max() > SLICE_SPACING_RTOL * step:
+        raise ValueError(f"{folder!r}: slices are not evenly spaced (gaps {gaps.min():.4g}-{gaps.max():.4g} mm)")
+    data = np.stack([slices[i].pixel_array for i in order])
+    row_spacing, col_spacing = (float(x) for x in first.PixelSpacing)  # between rows, between columns
+    spacing = np.array([step, row_spacing, col_spacing]) * _MM
+    direction = np.column_stack([normal, col_dir, row_dir])  # slice, row index, column index
+    return Volume(_labels(data, folder), spacing, position[order[0]] * _MM, direction)
+
+
+# --------------------------------------------------------------------------------------------
 # user mesh: load, safe repair, or a clear rejection
 # --------------------------------------------------------------------------------------------
 
@@ -667,7 +835,8 @@ def _repair_mesh(vertices, faces):
     if vertices.shape[0] < 4 or faces.shape[0] < 4 or faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"not a closed triangle surface: {vertices.shape[0]} vertices, faces of shape {faces.shape}")
     if not np.isfinite(vertices).all():
-        raise ValueError(f"the mesh has {int((~np.isfinite(vertices)).any(axis=1).sum())} vertices with NaN/inf coordinates")
+        bad = int((~np.isfinite(vertices)).any(axis=1).sum())
+        raise ValueError(f"the mesh has {bad} vertices with NaN/inf coordinates")
     vertices, faces = _merge_vertices(vertices, faces)
     # Faces with a repeated vertex (collapsed by the merge) and duplicate faces add nothing.
     repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])

@@ -189,3 +189,19 @@ def test_kernel_map_with_surface_normals_stays_rigid(coarse, render):
     u = _rigid(pv, [0.3, -0.2, 0.9], [0.0, 0.01, 0.0])
     exact = _rigid(rv, [0.3, -0.2, 0.9], [0.0, 0.01, 0.0])
     assert np.abs(W @ u - exact).max() <= EXACT * np.abs(exact).max()
+
+
+def test_weights_stay_bounded_where_particles_are_dense(coarse, render):
+    """Dense particles (rho = 3) make small neighbourhoods with little depth: without growth the
+    first-order weights explode; with the default Lebesgue target they stay near it."""
+    pv, pf = coarse
+    particles = sample_particles(pv, pf, 3.0).positions
+    rv = render[0]
+    grown = kernel_map(particles, rv)
+    fixed = kernel_map(particles, rv, lebesgue_target=None)
+    lebesgue = lambda W: np.abs(W).sum(axis=1).A.ravel()  # noqa: E731
+    assert lebesgue(grown).max() < 2.5
+    assert lebesgue(fixed).max() > 10.0
+    u = _rigid(particles, [0.5, 0.2, -0.4], [0.01, 0.0, 0.0])
+    exact = _rigid(rv, [0.5, 0.2, -0.4], [0.01, 0.0, 0.0])
+    assert np.abs(grown @ u - exact).max() <= EXACT * np.abs(exact).max()

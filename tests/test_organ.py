@@ -9,6 +9,7 @@ symmetric positive-definite stand-in with the same interface checks the generic 
 
 from __future__ import annotations
 
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
@@ -498,10 +499,8 @@ def test_rk2_warns_beyond_its_stability_limit(surfaces, compliance):
     """Critically damped, k = 1e4 1/s^2: RK2 is stable for omega dt <= 2, i.e. dt <= 20 ms."""
     material = Material(stiffness=1e4, damping=200.0)
     organ = Organ(surfaces, material, compliance=compliance, integrator="rk2")
-    import warnings as _warnings
-
-    with _warnings.catch_warnings():
-        _warnings.simplefilter("error")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
         organ.step(0.019)                       # omega dt = 1.9: fine, no warning
     with pytest.warns(RuntimeWarning, match="rk2 is unstable at dt = 0.021 s"):
         organ.step(0.021)

@@ -1,0 +1,150 @@
+"""Synthetic organ models: the build script (small), the shipped models/ folders, loading."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from mjbem import models
+from mjbem.meshcheck import check_surface, signed_volume
+
+#: Material ranges of Zhu & Gu (2012), Table 1 (porcine liver and kidney), in SI units.
+E_RANGE = (100e3, 110e3)
+NU_RANGE = (0.46, 0.5)
+DENSITY_RANGE = (1000.0, 1100.0)
+#: The shipped folders together stay small.
+MAX_TOTAL_BYTES = 5 * 2**20
+SHIPPED = {"liver": 1200, "kidney": 800}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    out = tmp_path_factory.mktemp("models")
+    start = time.perf_counter()
+    assert models.main(["--small", "--out", str(out)]) == 0
+    return out, time.perf_counter() - start
+
+
+def test_small_build_is_quick_and_complete(small):
+    out, seconds = small
+    assert seconds < 30.0
+    for name in models.ORGANS:
+        for file in ("organ.json", "surfaces.npz", "volume.npz", "coarse.obj", "README.md"):
+            assert (out / name / file).is_file()
+
+
+@pytest.mark.parametrize("name", sorted(models.ORGANS))
+def test_small_models_load_valid(small, name):
+    model = models.load(small[0] / name)
+    s = model.surfaces
+    for mesh in (s.fine, s.coarse):
+        check_surface(mesh.vertices, mesh.faces)
+    assert s.coarse_quality.n_vertices == models.ORGANS[name].small_coarse_vertices
+    assert s.min_angle_deg > 20.0
+    assert signed_volume(s.coarse.vertices, s.coarse.faces) == pytest.approx(s.fine_quality.volume, rel=0.03)
+    assert 0 < model.fixed.sum() < 0.5 * model.fixed.size
+    assert s.fixed is model.fixed
+
+
+def _check_meta(meta):
+    m = meta["material"]
+    assert E_RANGE[0] <= m["young_modulus"] <= E_RANGE[1]
+    assert NU_RANGE[0] <= m["poisson_ratio"] <= NU_RANGE[1]
+    assert DENSITY_RANGE[0] <= m["density"] <= DENSITY_RANGE[1]
+    assert meta["volume_m3"] == pytest.approx(meta["voxel_volume_m3"], rel=0.03)
+    assert {"vertices", "rule", "count", "description"} <= set(meta["fixed"])
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_shipped_model(name):
+    folder = models.MODELS_DIR / name
+    meta = json.loads((folder / "organ.json").read_text())
+    _check_meta(meta)
+    assert meta["small"] is False and meta["coarse"]["n_vertices"] == SHIPPED[name]
+    assert meta["coarse"]["min_angle_deg"] > 30.0
+    with np.load(folder / "surfaces.npz") as data:
+        fv, ff, cv, cf = (data[k] for k in ("fine_vertices", "fine_faces", "coarse_vertices", "coarse_faces"))
+    check_surface(fv, ff.astype(np.int64))
+    check_surface(cv, cf.astype(np.int64))
+    assert len(cv) == SHIPPED[name] and len(fv) > 10 * len(cv)
+    # The stored fixed vertices are the geometric rule evaluated on the stored mesh.
+    held = models.fixed_vertices(cv, cf, meta["fixed"]["rule"])
+    assert np.flatnonzero(held).tolist() == meta["fixed"]["vertices"]
+    assert 0 < held.sum() < 0.4 * held.size
+
+
+def test_shipped_models_are_small():
+    total = sum(f.stat().st_size for f in models.MODELS_DIR.rglob("*") if f.is_file())
+    assert total < MAX_TOTAL_BYTES
+
+
+def test_liver_anatomy():
+    meta = json.loads((models.MODELS_DIR / "liver" / "organ.json").read_text())
+    width, height, depth = meta["extent_m"]  # x left, y superior, z anterior
+    assert 0.20 <= width <= 0.25 and 0.13 <= depth <= 0.17 and 0.10 <= height <= 0.18
+    assert 1.3e-3 <= meta["volume_m3"] <= 1.7e-3  # ~1.5 L
+    with np.load(models.MODELS_DIR / "liver" / "surfaces.npz") as data:
+        v = data["fine_vertices"].astype(float)
+    # Right lobe (x < 0, patient's right) bigger than the left: more of the surface, and taller.
+    right, left = v[v[:, 0] < -0.02], v[v[:, 0] > 0.03]
+    assert len(right) > 1.5 * len(left)
+    assert np.ptp(right[:, 1]) > 1.3 * np.ptp(left[:, 1])
+
+
+def test_kidney_anatomy():
+    meta = json.loads((models.MODELS_DIR / "kidney" / "organ.json").read_text())
+    width, length, thickness = meta["extent_m"]
+    assert length == pytest.approx(0.11, rel=0.1)
+    assert width == pytest.approx(0.06, rel=0.1)
+    assert thickness == pytest.approx(0.03, rel=0.15)
+    # The hilum: in the mid-thickness plane the medial (-x) border is indented by > 8 mm at
+    # mid-height, compared with 2 cm above and below.
+    with np.load(models.MODELS_DIR / "kidney" / "surfaces.npz") as data:
+        v = data["fine_vertices"].astype(float)
+    plane = np.abs(v[:, 2] - 0.003) < 0.003
+    mid = plane & (np.abs(v[:, 1]) < 0.005)
+    beside = plane & (np.abs(np.abs(v[:, 1]) - 0.02) < 0.005)
+    assert v[mid, 0].min() > v[beside, 0].min() + 0.008
+
+
+def test_liver_render_map_is_bounded_and_rigid():
+    s = models.load("liver").surfaces
+    assert len(s.fine.vertices) > 20_000
+    W = s.render_map
+    lebesgue = np.abs(W).sum(axis=1).A.ravel()  # worst-case amplification of particle noise
+    assert np.percentile(lebesgue, 99) < 2.5 and lebesgue.max() < 3.5
+    assert np.diff(W.indptr).min() >= 6 and W.nnz / W.shape[0] < 16
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 degrees about z
+    moved = s.render_vertices(s.particles.positions @ R.T + [0.0, 0.1, 0.0])
+    exact = np.asarray(s.fine.vertices) @ R.T + [0.0, 0.1, 0.0]
+    assert np.abs(moved - exact).max() < 1e-12 * np.abs(exact).max()
+
+
+def test_load_shipped_and_other_resolution():
+    kidney = models.load("kidney")
+    assert kidney.surfaces.coarse_quality.n_vertices == 800
+    assert kidney.fixed.sum() == kidney.meta["fixed"]["count"]
+    coarse = models.load("kidney", coarse_vertices=150)  # rebuilt from the stored volume
+    assert coarse.surfaces.coarse_quality.n_vertices == 150
+    assert 0 < coarse.fixed.sum() < 0.5 * 150
+
+
+def test_fixed_rule_kinds():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    ball = models.fixed_vertices(v, f, [{"kind": "ball", "centre": [0, 0, 0], "radius": 0.5}])
+    assert ball.tolist() == [True, False, False, False]
+    half = models.fixed_vertices(v, f, [{"kind": "halfspace", "point": [0, 0, 0.5], "direction": [0, 0, 1]}])
+    assert half.tolist() == [False, False, False, True]
+    facing = models.fixed_vertices(v, f, [{"kind": "all", "normal": [1, 1, 1], "min_cos": 0.5}])
+    assert facing.tolist() == [False, True, True, True]
+    with pytest.raises(ValueError, match="kind"):
+        models.fixed_vertices(v, f, [{"kind": "cube"}])
+
+
+def test_unknown_organ_and_missing_folder(tmp_path):
+    with pytest.raises(ValueError, match="unknown organ"):
+        models.synthetic_volume("spleen")
+    with pytest.raises(FileNotFoundError, match="python -m mjbem.models"):
+        models.load("liver", root=tmp_path)
