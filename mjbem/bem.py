@@ -470,6 +470,41 @@ class Compliance:
         E, _ = check_material(young_modulus, self.poisson_ratio)
         return Compliance(self.vertices, self.faces, self.fixed, self._unit, E, self.poisson_ratio)
 
+    def masked(self, spread) -> "Compliance":
+        """This compliance after a linear force-spreading map, composed once.
+
+        ``masked(S).displacement(f)`` equals ``displacement(S @ f)`` (to float32 rounding) for
+        nodal forces ``f`` on free vertices: the pressure mask's spreading (``PressureMask.matrix``)
+        folded into the operator. A step then reads the rows of the vertices that the contact
+        forces land on, not those of the whole mask support (3 instead of ~36 vertices for a
+        point force at mask scale 0.02 on 1200 vertices).
+
+        Parameters
+        ----------
+        spread : (n, n) sparse or dense
+            Column ``j`` spreads a unit force at vertex ``j`` over the vertices (columns sum to 1
+            for a force-conserving mask). Whatever lands on fixed vertices goes into the support.
+
+        Returns
+        -------
+        Compliance
+            Same mesh, fixed set and material; costs one operator's memory.
+        """
+        n = len(self.fixed)
+        S = sparse.csr_matrix(spread, dtype=float)
+        if S.shape != (n, n):
+            raise ValueError(f"spread must have shape ({n}, {n}); got {S.shape}")
+        # XiT_m[j] = sum_i S[i, j] XiT[i] over free vertices i, j (rows of 3 force components).
+        St = S[self.free][:, self.free].T.tocsr()
+        rows = self._unit.reshape(len(self.free), -1)
+        unit = np.empty_like(rows)
+        chunk = max(1, rows.shape[1] // 8)
+        for start in range(0, rows.shape[1], chunk):
+            unit[:, start : start + chunk] = St @ rows[:, start : start + chunk]
+        composite = Compliance(self.vertices, self.faces, self.fixed, unit.reshape(self._unit.shape),
+                               self.young_modulus, self.poisson_ratio)
+        return composite
+
     # -- runtime -------------------------------------------------------------------------------
 
     @property

@@ -768,8 +768,12 @@ class OrganCoupling:
             if np.any(gpos[k] + reach < lo_box) or np.any(gpos[k] - reach > hi_box):
                 self._touching[k] = self._inside_geom[k] = False
                 continue
-            d = targets - gpos[k]
-            near = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= reach * reach)
+            # broadphase: the point's line (rest point along its rest normal) passes within
+            # the geom's bounding sphere
+            d = gpos[k] - pts.rest
+            along = np.einsum("ij,ij->i", d, pts.normals)
+            off2 = np.einsum("ij,ij->i", d, d) - along * along
+            near = np.flatnonzero((off2 <= reach * reach) & (along <= reach + CONTACT_MARGIN))
             lo = np.zeros(0)
             if near.size:
                 # lines along the rest normals through the rest points (small-deformation
@@ -779,9 +783,14 @@ class OrganCoupling:
                 # where the point's line meets the geom above its current target: lo and hi
                 # measured from the target (a geom entirely below it is inside the organ)
                 un = np.einsum("ij,ij->i", targets[near] - pts.rest[near], pts.normals[near])
-                # (no test on lo - un: the candidate set must not depend on the last solution,
-                # or the active set can cycle; far points are filtered by reach above)
-                hit = np.isfinite(lo) & (hi >= un)
+                # A geom entirely below a point's target is inside the organ there (e.g. the
+                # far side of the organ's wall): not a contact - unless the point was in contact
+                # at the last step (the rim of an indenter pushes its points below the geom's
+                # lower end on their lines: keeping them avoids an in/out cycle).
+                # Points whose geom lies more than the margin above them are left out (they
+                # cannot be active; an active point has lo = un, so this cannot cycle).
+                was = np.isin(near, self._warm)
+                hit = np.isfinite(lo) & ((hi >= un) | was) & ((lo - un < CONTACT_MARGIN) | was)
                 near, lo, un = near[hit], lo[hit], un[hit]
                 held = self.C.held[near]
                 self.held_contacts += int(np.count_nonzero(held & (lo < 0)))

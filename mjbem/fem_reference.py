@@ -91,6 +91,10 @@ _CLAMP_EDGE_RATIO = 0.125
 _GRADING = 0.3
 #: A triangle is bisected while its longest edge exceeds this factor times the target length.
 _BISECT_SLACK = 1.4
+#: A point is on the clamp curve when |x - x_clamp| is below this fraction of the body size.
+_ON_CURVE_TOL = 1e-10
+#: Smallest acceptable 2 area / longest edge^2 of a FEM surface triangle (equilateral: 0.87).
+_MIN_TRIANGLE_QUALITY = 0.05
 
 #: TetGen quality switches: radius-edge ratio and minimum dihedral angle (degrees).
 _TETGEN_MINRATIO = 1.5
@@ -282,6 +286,8 @@ def _bisect(unit: np.ndarray, faces: np.ndarray, physical: np.ndarray, marked: n
     longest edge split (closure, iterated), and then is divided into 2, 3 or 4 triangles.
     New vertices are edge midpoints on the unit sphere (the caller maps them to the surface).
     Orientation is kept; angles stay bounded below by about half the initial minimum.
+
+    Returns the new ``unit`` and ``faces`` and the parent edge ``(k, 2)`` of each new vertex.
     """
     edges, face_edges = _edges_of(faces)
     length = np.linalg.norm(physical[edges[:, 0]] - physical[edges[:, 1]], axis=1)
@@ -315,11 +321,117 @@ def _bisect(unit: np.ndarray, faces: np.ndarray, physical: np.ndarray, marked: n
     out += tris(sm & sn & ~sp, (a, m, c), (m, b, n), (m, n, c))
     out += tris(sm & ~sn & sp, (a, m, p), (p, m, c), (m, b, c))
     out += tris(sm & sn & sp, (a, m, p), (p, m, c), (m, b, n), (m, n, c))
-    return unit, np.vstack(out)
+    return unit, np.vstack(out), edges[cut]
+
+
+def _on_clamp_curve(problem: ClampPatchProblem, vertices: np.ndarray) -> np.ndarray:
+    """Which points lie on the clamp plane (to round-off)."""
+    return np.abs(vertices[:, 0] - problem.x_clamp) <= _ON_CURVE_TOL * problem.size
+
+
+def _project_to_clamp(problem: ClampPatchProblem, unit: np.ndarray) -> np.ndarray:
+    """Move unit-sphere preimages so that their surface points lie on the clamp plane.
+
+    Newton's method for ``g(s) = F(s)_x - x_clamp = 0`` along the tangential gradient of ``g``
+    on the unit sphere (a small, nearly normal-to-the-curve move on the surface).
+    """
+    x_clamp, step = problem.x_clamp, 1e-6
+    s = np.array(unit, dtype=float)
+    for _ in range(30):
+        g = problem.surface_map(s)[:, 0] - x_clamp
+        if np.all(np.abs(g) <= 0.1 * _ON_CURVE_TOL * problem.size):
+            return s
+        grad = np.empty_like(s)
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = step
+            grad[:, k] = (problem.surface_map(s + d)[:, 0]
+                          - problem.surface_map(s - d)[:, 0]) / (2 * step)
+        tangent = grad - np.sum(grad * s, axis=1, keepdims=True) * s
+        s = s - (g / np.sum(tangent * tangent, axis=1))[:, None] * tangent
+        s /= np.linalg.norm(s, axis=1, keepdims=True)
+    raise RuntimeError("could not place surface points on the clamp curve")
+
+
+def _conform_to_clamp(problem: ClampPatchProblem, unit: np.ndarray, faces: np.ndarray):
+    """Make the mesh conform to the clamp curve, so the held region is a union of triangles.
+
+    Of each edge that crosses the clamp plane, an endpoint within a quarter of the edge's length
+    of the plane is moved onto it (the nearer one); no triangle gets all three vertices on the
+    curve. The edges that still cross are split at the crossing (their triangles into two or
+    three). Afterwards no edge crosses the plane.
+    """
+    vertices = problem.surface_map(unit)
+    g = vertices[:, 0] - problem.x_clamp
+    edges, _ = _edges_of(faces)
+    ga, gb = g[edges[:, 0]], g[edges[:, 1]]
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    crossing = (ga * gb) < 0
+    near_a = np.abs(ga) <= np.abs(gb)
+    nearer = np.where(near_a, edges[:, 0], edges[:, 1])
+    gap = np.minimum(np.abs(ga), np.abs(gb))
+    snap = np.zeros(len(unit), dtype=bool)
+    snap[nearer[crossing & (gap < 0.25 * length)]] = True
+    on_curve = _on_clamp_curve(problem, vertices)
+    while True:  # never three vertices of one triangle on the curve
+        full = np.all((snap | on_curve)[faces], axis=1)
+        if not full.any():
+            break
+        tri = faces[full]
+        moved = np.where(snap[tri], np.abs(g[tri]), -1.0)
+        snap[tri[np.arange(len(tri)), np.argmax(moved, axis=1)]] = False
+    unit = unit.copy()
+    if snap.any():
+        unit[snap] = _project_to_clamp(problem, unit[snap])
+    # Split what still crosses.
+    g = problem.surface_map(unit)[:, 0] - problem.x_clamp
+    ga, gb = g[edges[:, 0]], g[edges[:, 1]]
+    cut = np.flatnonzero(ga * gb < 0)
+    if len(cut) == 0:
+        return unit, faces
+    t = (ga[cut] / (ga[cut] - gb[cut]))[:, None]
+    start = unit[edges[cut, 0]] * (1 - t) + unit[edges[cut, 1]] * t
+    start /= np.linalg.norm(start, axis=1, keepdims=True)
+    new_vertex = np.full(len(edges), -1)
+    new_vertex[cut] = len(unit) + np.arange(len(cut))
+    unit = np.vstack([unit, _project_to_clamp(problem, start)])
+    return unit, _split_faces(faces, new_vertex, problem.surface_map(unit))
+
+
+def _split_faces(faces, new_vertex_of_edge, vertices):
+    """Split faces with one or two split edges (``new_vertex_of_edge[e] >= 0``) conformingly."""
+    _, face_edges = _edges_of(faces)
+    mids = new_vertex_of_edge[face_edges]  # (f, 3): vertex on local edge k = (v_k, v_k+1)
+    count = (mids >= 0).sum(axis=1)
+    if np.any(count == 3):
+        raise RuntimeError("a triangle has all three edges crossing the clamp plane")
+    rows = np.arange(len(faces))
+    # Rotate so that local edge 0 is split (one split edge) or edges 0 and 2 are (two).
+    first = np.where(count == 1, np.argmax(mids >= 0, axis=1), np.argmin(mids >= 0, axis=1) + 1)
+    rot = (first[:, None] + np.arange(3)) % 3
+    a, b, c = (faces[rows, rot[:, k]] for k in range(3))
+    m, p = mids[rows, rot[:, 0]], mids[rows, rot[:, 2]]
+    out = [faces[count == 0]]
+    one, two = count == 1, count == 2
+    out += [np.column_stack([a, m, c])[one], np.column_stack([m, b, c])[one]]
+    # Quad (m, b, c, p): cut along the shorter diagonal.
+    short_mc = (np.linalg.norm(vertices[m] - vertices[c], axis=1)
+                <= np.linalg.norm(vertices[b] - vertices[p], axis=1))
+    q1, q2 = two & short_mc, two & ~short_mc
+    out += [np.column_stack([a, m, p])[two]]
+    out += [np.column_stack([m, b, c])[q1], np.column_stack([m, c, p])[q1]]
+    out += [np.column_stack([m, b, p])[q2], np.column_stack([p, b, c])[q2]]
+    return np.vstack(out)
 
 
 def graded_surface(problem: ClampPatchProblem, refinement: int):
-    """The FEM's surface: geodesic frequency ``refinement``, refined towards the clamp curve.
+    """The FEM's surface: geodesic frequency ``refinement``, conforming to the clamp curve and
+    refined towards it.
+
+    The base mesh is made conforming to the clamp curve (:func:`_conform_to_clamp`), then bisected
+    where its edges exceed the target length ``min(h0, h0 / 8 + 0.3 d)`` (``d``: distance from
+    the clamp plane); midpoints of edges on the curve are put back on the curve, and a final
+    pass removes the O(h^2) crossings that the curvature of the surface creates.
 
     Returns
     -------
@@ -334,6 +446,8 @@ def graded_surface(problem: ClampPatchProblem, refinement: int):
     vertices = problem.surface_map(unit)
     h0 = _mean_edge(vertices, faces)
     x_clamp = problem.x_clamp
+    unit, faces = _conform_to_clamp(problem, unit, faces)
+    vertices = problem.surface_map(unit)
     for _ in range(64):
         tri = vertices[faces]
         x = tri[..., 0]
@@ -344,9 +458,41 @@ def graded_surface(problem: ClampPatchProblem, refinement: int):
         marked = longest > _BISECT_SLACK * target
         if not marked.any():
             break
-        unit, faces = _bisect(unit, faces, vertices, marked)
+        on_curve = _on_clamp_curve(problem, vertices)
+        n_old = len(unit)
+        unit, faces, parents = _bisect(unit, faces, vertices, marked)
+        new_on_curve = on_curve[parents].all(axis=1)
+        if new_on_curve.any():
+            idx = n_old + np.flatnonzero(new_on_curve)
+            unit[idx] = _project_to_clamp(problem, unit[idx])
         vertices = problem.surface_map(unit)
+    unit, faces = _conform_to_clamp(problem, unit, faces)
+    vertices = problem.surface_map(unit)
+    _check_surface(vertices, faces)
     return vertices, faces, unit
+
+
+def _check_surface(vertices, faces):
+    """Every triangle non-degenerate and outward (normal along the position from the body's
+    centroid is not required for non-convex shapes: check against the neighbours instead)."""
+    tri = vertices[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.linalg.norm(normal, axis=1)
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
+    quality = area2 / longest**2  # 2 area / longest^2: sqrt(3)/2 for equilateral
+    if quality.min() < _MIN_TRIANGLE_QUALITY:
+        raise RuntimeError(f"FEM surface has a degenerate triangle (quality {quality.min():.3g})")
+    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
+    if volume <= 0:
+        raise RuntimeError("FEM surface is inward oriented")
+    # Adjacent triangles must not fold over (their normals would point apart).
+    edges, face_edges = _edges_of(faces)
+    order = np.argsort(face_edges.ravel(), kind="stable")
+    pairs = order.reshape(-1, 2) // 3
+    unit_normal = normal / area2[:, None]
+    cos = np.einsum("ij,ij->i", unit_normal[pairs[:, 0]], unit_normal[pairs[:, 1]])
+    if cos.min() < 0.0:
+        raise RuntimeError(f"FEM surface folds over (dihedral cosine {cos.min():.3g})")
 
 
 def _mean_edge(vertices, faces) -> float:

@@ -219,6 +219,7 @@ class Organ:
         self.compliance = self._compliance(compliance, material, cache)
         self._fast_product = hasattr(self.compliance, "free_displacement")
         self.mask = mask if mask is not None else self._default_mask(mask_scale)
+        self._response = self._masked_compliance()
 
         B = barycentric_map(faces, face, bary, n)
         self.barycentric_map = B
@@ -331,6 +332,13 @@ class Organ:
             compliance = compliance.with_young_modulus(material.young_modulus)
         return compliance
 
+    def _masked_compliance(self):
+        """The operator a step applies: the compliance with the mask folded in when both allow
+        it (:meth:`mjbem.bem.Compliance.masked`), else None (spread, then multiply)."""
+        if self.mask is None or not hasattr(self.mask, "matrix") or not hasattr(self.compliance, "masked"):
+            return None
+        return self.compliance.masked(self.mask.matrix)
+
     def _default_mask(self, mask_scale):
         if mask_scale is None:
             return None
@@ -395,6 +403,8 @@ class Organ:
                              "a new compliance operator: build a new Organ")
         if material.young_modulus != old.young_modulus:
             self.compliance = self.compliance.with_young_modulus(material.young_modulus)
+            if self._response is not None:
+                self._response = self._response.with_young_modulus(material.young_modulus)
             self._dirty = True
             self._last_load = None  # same load, new targets
         if material.density != old.density and not self._masses_given:
@@ -596,6 +606,8 @@ class Organ:
         """(n, 3) coarse displacement of nodal forces on free vertices (mask, compliance)."""
         keep = ~self.fixed[idx]
         idx, f = idx[keep], f[keep]
+        if self._response is not None:
+            return self._response.displacement(f, indices=idx)
         if self.mask is not None and idx.size:
             idx, f = self.mask.spread(idx, f)
         return self.compliance.displacement(f, indices=idx)
@@ -632,6 +644,10 @@ class Organ:
         self._settled = False
         if idx.size == 0:
             self._targets[...] = self._rest
+            return
+        if self._response is not None:
+            u_free = self._response.free_displacement(idx, f).reshape(-1, 3)
+            self._map_to_targets(u_free)
             return
         if self.mask is not None:
             idx, f = self.mask.spread(idx, f)

@@ -110,9 +110,27 @@ def static_displacement(organ, particle, force):
     w = organ._particle_bary[particle]
     idx, f = corners, w[:, None] * np.asarray(force, float)[None, :]
     keep = ~organ.fixed[idx]
-    idx, f = organ.mask.spread(idx[keep], f[keep])
-    u = organ.compliance.displacement(f, indices=idx)
+    if organ._response is not None:
+        # The organ applies the compliance with the mask folded in (test_masked_compliance
+        # checks it against spreading first, to float32 rounding).
+        u = organ._response.displacement(f[keep], indices=idx[keep])
+    else:
+        idx, f = organ.mask.spread(idx[keep], f[keep])
+        u = organ.compliance.displacement(f, indices=idx)
     return organ.barycentric_map @ u
+
+
+def test_masked_compliance_equals_spread_then_multiply(surfaces, compliance):
+    """Folding the pressure mask into the operator changes nothing but float32 rounding."""
+    organ = Organ(surfaces, compliance=compliance)
+    assert organ._response is not None
+    rng = np.random.default_rng(7)
+    idx = rng.choice(np.flatnonzero(~organ.fixed), 3, replace=False)
+    f = rng.normal(size=(3, 3))
+    spread_idx, spread_f = organ.mask.spread(idx, f)
+    expected = organ.compliance.displacement(spread_f, indices=spread_idx)
+    got = organ._response.displacement(f, indices=idx)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6 * np.abs(expected).max())
 
 
 def run(organ, seconds, dt=DT, record=None):

@@ -7,7 +7,7 @@ import importlib
 import sys
 
 #: Benchmark name -> module in this package with ``add_arguments(parser)`` and ``main(args)``.
-BENCHMARKS = {"bem": "mjbem.bench.bem"}
+BENCHMARKS = {"bem": "mjbem.bench.bem", "dynamics": "mjbem.bench.dynamics"}
 
 
 def main(argv=None) -> int:

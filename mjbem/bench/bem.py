@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from .. import bem, shapes
+from . import median_time
 from ..verification import kelvin_problem
 
 #: Geodesic frequencies: 252, 812, 1212 and 2562 vertices.
@@ -41,15 +42,6 @@ def body(frequency):
     vertices, faces = shapes.organ_like(frequency)
     x = vertices[:, 0]
     return vertices, faces, x < x.min() + 0.25 * np.ptp(x)
-
-
-def median_time(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def product_times(compliance, rng):
