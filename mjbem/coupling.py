@@ -136,8 +136,9 @@ def _slab(w, n, half):
 
 
 def _intersect(a, b):
-    lo = np.fmax(a[0], b[0])
-    hi = np.fmin(a[1], b[1])
+    """Intersection of two intervals; NaN (empty) propagates."""
+    lo = np.maximum(a[0], b[0])
+    hi = np.minimum(a[1], b[1])
     bad = ~(lo <= hi)
     return np.where(bad, _NAN, lo), np.where(bad, _NAN, hi)
 
@@ -270,89 +271,58 @@ class MaskedCompliance:
     ``C[p, q]`` (3 x 3, m/N) is the displacement of point ``p`` per unit force applied at point
     ``q``, exactly as :class:`mjbem.organ.Organ` computes targets: the force is split over the
     point's face corners, the part on held corners goes into the support, the rest is spread by
-    the pressure mask and multiplied by the BEM compliance.
-
-    The response to a unit force at a point (three columns of ``3 n_free``) is computed once,
-    from the rows of the loaded vertices only, and kept (up to ``capacity`` points, oldest
-    dropped first): contacts move slowly over the surface, so a step typically reads a few
-    cached columns.
+    the pressure mask and multiplied by the BEM compliance. With the mask folded into the
+    operator (:meth:`mjbem.bem.Compliance.masked`) a block reads only the rows and columns of
+    the touched points' face corners.
 
     Parameters
     ----------
-    compliance : mjbem.bem.Compliance
-    mask : mjbem.mask.PressureMask or None
+    response : mjbem.bem.Compliance
+        The masked compliance (``compliance.masked(mask.matrix)``, or the plain compliance
+        when there is no mask).
     points : ContactPoints
-    capacity : int
-        Points whose columns are kept.
     """
 
-    def __init__(self, compliance, mask, points: ContactPoints, capacity: int = 512):
-        self.compliance = compliance
-        self.mask = mask
+    def __init__(self, response, points: ContactPoints):
+        self.response = response
         self.points = points
-        self.capacity = int(capacity)
-        fixed = np.asarray(compliance.fixed, dtype=bool)
-        n = len(fixed)
-        self._position = np.full(n, -1, dtype=np.int64)
-        self._position[compliance.free] = np.arange(len(compliance.free))
-        self._unit = _unit_operator(compliance)
-        self._E = float(compliance.young_modulus)
-        # weights on free corners only (held corners pass their share to the support)
-        free_w = np.where(fixed[points.corners], 0.0, points.weights)
-        self._free_weights = free_w
+        fixed = np.asarray(response.fixed, dtype=bool)
+        self._position = np.full(len(fixed), -1, dtype=np.int64)
+        self._position[response.free] = np.arange(len(response.free))
+        self._unit = _unit_operator(response)
+        self._E = float(response.young_modulus)
+        pos = self._position[points.corners]                       # (p, 3), -1 on held corners
+        self._weights = np.where(pos >= 0, points.weights, 0.0)
+        self._dof = 3 * np.maximum(pos, 0)[:, :, None] + np.arange(3)   # (p, 3 corners, 3)
         #: (p,) bool: points entirely on held vertices (no compliance: they cannot move)
-        self.held = ~(free_w > 0).any(axis=1)
-        self._cache: dict[int, np.ndarray] = {}
+        self.held = ~(self._weights > 0).any(axis=1)
+
+    @classmethod
+    def of_organ(cls, organ, points: ContactPoints) -> "MaskedCompliance":
+        """The operator an :class:`mjbem.organ.Organ` steps with (shared, not copied)."""
+        response = getattr(organ, "_response", None)
+        if response is None:
+            response = organ.compliance
+            if organ.mask is not None:
+                response = response.masked(organ.mask.matrix)
+        return cls(response, points)
 
     @property
     def young_modulus(self) -> float:
         return self._E
 
-    def clear(self) -> None:
-        """Drop the cached columns (e.g. after the compliance changed)."""
-        self._cache.clear()
-
-    def _column(self, q: int) -> np.ndarray:
-        """``(3, 3 n_free)`` float32: free-vertex displacements per unit force x, y, z at point
-        ``q``, for E = 1 Pa."""
-        col = self._cache.get(q)
-        if col is not None:
-            return col
-        w = self._free_weights[q]
-        corners = self.points.corners[q][w > 0]
-        w = w[w > 0]
-        if self.mask is not None:
-            idx, f = self.mask.spread(corners, np.repeat(w[:, None], 3, axis=1))
-            weight = f[:, 0]
-        else:
-            idx, weight = corners, w
-        pos = self._position[idx]
-        keep = pos >= 0
-        pos, weight = pos[keep], weight[keep].astype(np.float32)
-        m = self._unit.shape[1]
-        if pos.size:
-            rows = self._unit[(3 * pos[:, None] + np.arange(3)).ravel()].reshape(len(pos), 3, m)
-            col = np.einsum("s,sbm->bm", weight, rows)
-        else:
-            col = np.zeros((3, m), np.float32)
-        if len(self._cache) >= self.capacity:
-            self._cache.pop(next(iter(self._cache)))
-        self._cache[q] = col
-        return col
-
     def block(self, rows, cols) -> np.ndarray:
         """``C[rows, cols]`` as a ``(3 len(rows), 3 len(cols))`` float64 array (m/N)."""
         rows = np.asarray(rows, dtype=np.int64)
         cols = np.asarray(cols, dtype=np.int64)
-        if rows.size == 0 or cols.size == 0:
-            return np.zeros((3 * rows.size, 3 * cols.size))
-        stack = np.stack([self._column(int(q)) for q in cols])           # (Q, 3b, 3nf)
-        pos = self._position[self.points.corners[rows]]                   # (P, 3c)
-        w = np.where(pos >= 0, self.points.weights[rows], 0.0)
-        dof = 3 * np.maximum(pos, 0)[:, :, None] + np.arange(3)           # (P, 3c, 3a)
-        g = stack[:, :, dof]                                              # (Q, 3b, P, 3c, 3a)
-        C = np.einsum("qbpca,pc->paqb", g, w) / self._E
-        return C.reshape(3 * rows.size, 3 * cols.size)
+        P, Q = rows.size, cols.size
+        if P == 0 or Q == 0:
+            return np.zeros((3 * P, 3 * Q))
+        # unit[force dof, displacement dof]: force at Q's corners, displacement at P's corners
+        G = self._unit[np.ix_(self._dof[cols].ravel(), self._dof[rows].ravel())]
+        G = G.reshape(Q, 3, 3, P, 3, 3).astype(float)                  # q, c', b, p, c, a
+        C = np.einsum("qdbpca,pc,qd->paqb", G, self._weights[rows], self._weights[cols])
+        return C.reshape(3 * P, 3 * Q) / self._E
 
 
 def _unit_operator(compliance):
@@ -499,13 +469,15 @@ def solve_contacts(C, normals, required, owner, grasp_points=None, grasp_displac
     return lam, fg, K, iterations, active
 
 
-def implicit_forces(force, stiffness, inverse_inertia, velocity, dt):
+def implicit_forces(force, stiffness, inverse_inertia, velocity, dt, other_acceleration=None):
     """Backward-Euler contact forces for instruments with degrees of freedom.
 
-    ``F_applied = (I + dt^2 K A)^-1 (F - dt K v)``: the force the contact spring ``F(x) ~ F -
-    K (x - x_now)`` has at the end of the step when the application points move with
-    ``v_next = v + dt A F_applied`` (other forces left out), so a stiff organ cannot make the
-    instrument ring or explode, whatever ``dt``. Equal to ``F`` when ``v = 0``.
+    ``F_applied = (I + dt^2 K A)^-1 (F - dt K (v + dt a_other))``: the force the contact spring
+    ``F(x) ~ F - K (x - x_now)`` has at the end of the step when the application points move
+    with ``v_next = v + dt (A F_applied + a_other)``, so a stiff organ cannot make the instrument
+    ring or explode, whatever ``dt``. ``a_other`` is the acceleration the other forces give the
+    points (the caller estimates it from the last step); at rest ``a_other = -A F`` and
+    ``F_applied = F`` exactly.
 
     Parameters
     ----------
@@ -519,6 +491,8 @@ def implicit_forces(force, stiffness, inverse_inertia, velocity, dt):
         ``v = J qvel`` (m/s).
     dt : float
         Step (s).
+    other_acceleration : (3 b,) float, optional
+        ``a_other`` (m/s^2); default 0.
 
     Returns
     -------
@@ -526,7 +500,10 @@ def implicit_forces(force, stiffness, inverse_inertia, velocity, dt):
     """
     n = len(force)
     lhs = np.eye(n) + dt * dt * stiffness @ inverse_inertia
-    return np.linalg.solve(lhs, force - dt * stiffness @ velocity)
+    v = np.asarray(velocity, dtype=float)
+    if other_acceleration is not None:
+        v = v + dt * np.asarray(other_acceleration, dtype=float)
+    return np.linalg.solve(lhs, force - dt * stiffness @ v)
 
 
 # --------------------------------------------------------------------------------------------
@@ -606,7 +583,7 @@ class OrganCoupling:
         surfaces = organ.surfaces
         self.points = ContactPoints.from_mesh(surfaces.coarse.vertices, surfaces.coarse.faces,
                                               surfaces.particles.face, surfaces.particles.barycentric)
-        self.C = MaskedCompliance(organ.compliance, organ.mask, self.points)
+        self.C = MaskedCompliance.of_organ(organ, self.points)
         self._geoms = np.asarray([g for ins in self.instruments for g in ins.geoms], dtype=np.int64)
         self._geom_instrument = np.asarray(
             [k for k, ins in enumerate(self.instruments) for _ in ins.geoms], dtype=np.int64)
@@ -674,6 +651,8 @@ class OrganCoupling:
         instruments, ``data.xfrc_applied`` of instrument bodies with dofs, ``instrument_forces``.
         """
         organ, pts = self.organ, self.points
+        if self.C.young_modulus != organ.material.young_modulus:   # material changed
+            self.C = MaskedCompliance.of_organ(organ, pts)
         targets = organ.particle_targets                        # elastic shape, organ frame
 
         # 1. instrument geoms in the organ frame, and how far each moved since the last step
@@ -873,6 +852,7 @@ class OrganCoupling:
         import mujoco
 
         # remove last step's contribution (users may set their own xfrc_applied too)
+        prev = dict(zip(self._applied_bodies.tolist(), self._applied[:, :3]))
         if self._applied_bodies.size:
             np.subtract.at(data.xfrc_applied, self._applied_bodies, self._applied)
         self._applied_bodies, self._applied = np.zeros(0, np.int64), np.zeros((0, 6))
@@ -903,11 +883,15 @@ class OrganCoupling:
         mujoco.mj_solveM(model, data, MinvJ, J)           # rows of J M^-1 (M symmetric)
         A = J @ MinvJ.T
         v = J @ data.qvel
+        bodies = owners[dyn]
+        # other forces' acceleration of the points, from the last step: its acceleration less
+        # the part our own applied force gave (at rest this is -A F: F_applied = F exactly)
+        f_prev = np.concatenate([prev.get(int(b), np.zeros(3)) for b in bodies])
+        a_other = J @ data.qacc - A @ f_prev
         dofs = (3 * dyn[:, None] + np.arange(3)).ravel()
         Kd = K[np.ix_(dofs, dofs)].reshape(len(dyn), 3, len(dyn), 3)
         Kw = np.einsum("ij,ajbk,lk->aibl", R, Kd, R).reshape(3 * len(dyn), 3 * len(dyn))
-        Fd = implicit_forces(F[dyn].ravel(), Kw, A, v, dt).reshape(-1, 3)
-        bodies = owners[dyn]
+        Fd = implicit_forces(F[dyn].ravel(), Kw, A, v, dt, a_other).reshape(-1, 3)
         torque = np.cross(P[dyn] - data.xipos[bodies], Fd)
         self._applied = np.c_[Fd, torque]
         self._applied_bodies = bodies
