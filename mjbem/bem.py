@@ -420,6 +420,8 @@ class Compliance:
         self.poisson_ratio = float(poisson_ratio)
         #: Precompute timings (``assembly_s``, ``solve_s``), or None when loaded from the cache.
         self.timings = None
+        #: Key of the operator in the on-disk cache (None when built without it).
+        self.cache_key = None
 
     # -- construction ------------------------------------------------------------------------
 
@@ -447,20 +449,16 @@ class Compliance:
         Compliance
         """
         vertices, faces, fixed, E, nu = _validated(vertices, faces, fixed, young_modulus, poisson_ratio)
-        unit, timings = None, None
+        key = None
         if cache:
             from . import cache as disk
 
             key = disk.cache_key("compliance", METHOD_VERSION, vertices, faces, fixed, float(nu))
-            hit = disk.load(key)
-            if hit is not None:
-                unit = hit[0]["unit_transposed"]
-        if unit is None:
-            unit, timings = _unit_compliance(vertices, faces, fixed, nu)
-            if cache:
-                disk.store(key, {"unit_transposed": unit}, {"n": len(vertices), "nu": float(nu)})
+        unit, timings = _cached(key, lambda: _unit_compliance(vertices, faces, fixed, nu),
+                                {"n": len(vertices), "nu": float(nu)})
         compliance = cls(vertices, faces, fixed, unit, E, nu)
         compliance.timings = timings
+        compliance.cache_key = key
         return compliance
 
     def with_young_modulus(self, young_modulus: float) -> "Compliance":
@@ -468,9 +466,11 @@ class Compliance:
         from .meshcheck import check_material
 
         E, _ = check_material(young_modulus, self.poisson_ratio)
-        return Compliance(self.vertices, self.faces, self.fixed, self._unit, E, self.poisson_ratio)
+        other = Compliance(self.vertices, self.faces, self.fixed, self._unit, E, self.poisson_ratio)
+        other.cache_key = self.cache_key
+        return other
 
-    def masked(self, spread) -> "Compliance":
+    def masked(self, spread, *, cache=True) -> "Compliance":
         """This compliance after a linear force-spreading map, composed once.
 
         ``masked(S).displacement(f)`` equals ``displacement(S @ f)`` (to float32 rounding) for
@@ -485,6 +485,10 @@ class Compliance:
             Column ``j`` spreads a unit force at vertex ``j`` over the vertices (columns sum to 1
             for a force-conserving mask). Whatever lands on fixed vertices goes into the support.
 
+        cache : bool
+            Keep the composite in the on-disk cache beside this operator (when this one came from
+            the cache), memory-mapped, so that processes with the same organ share one copy.
+
         Returns
         -------
         Compliance
@@ -494,16 +498,26 @@ class Compliance:
         S = sparse.csr_matrix(spread, dtype=float)
         if S.shape != (n, n):
             raise ValueError(f"spread must have shape ({n}, {n}); got {S.shape}")
-        # XiT_m[j] = sum_i S[i, j] XiT[i] over free vertices i, j (rows of 3 force components).
+        key = None
+        if cache and self.cache_key is not None:
+            from . import cache as disk
+
+            key = disk.cache_key("masked", self.cache_key, S.indptr, S.indices, S.data)
+        unit, _ = _cached(key, lambda: (self._compose(S), None), {"base": self.cache_key})
+        composite = Compliance(self.vertices, self.faces, self.fixed, unit, self.young_modulus,
+                               self.poisson_ratio)
+        composite.cache_key = key
+        return composite
+
+    def _compose(self, S):
+        """``XiT_m[j] = sum_i S[i, j] XiT[i]`` over free vertices ``i, j`` (3-row blocks)."""
         St = S[self.free][:, self.free].T.tocsr()
         rows = self._unit.reshape(len(self.free), -1)
-        unit = np.empty_like(rows)
+        unit = np.empty(rows.shape, dtype=np.float32)
         chunk = max(1, rows.shape[1] // 8)
         for start in range(0, rows.shape[1], chunk):
             unit[:, start : start + chunk] = St @ rows[:, start : start + chunk]
-        composite = Compliance(self.vertices, self.faces, self.fixed, unit.reshape(self._unit.shape),
-                               self.young_modulus, self.poisson_ratio)
-        return composite
+        return unit.reshape(self._unit.shape)
 
     # -- runtime -------------------------------------------------------------------------------
 
@@ -583,6 +597,25 @@ class Compliance:
         out = np.zeros((3 * n, 3 * n))
         out[np.ix_(dof, dof)] = self._unit.T.astype(float) / self.young_modulus
         return out
+
+
+def _cached(key, compute, meta):
+    """The operator under ``key`` in the on-disk cache, memory-mapped (read-only, shared between
+    processes), or ``compute()``'d, stored and mapped. ``key`` None: compute, no cache.
+
+    Returns ``(unit, timings)``; timings are None on a cache hit.
+    """
+    if key is None:
+        return compute()
+    from . import cache as disk
+
+    hit = disk.load(key, mmap=True)
+    if hit is not None:
+        return hit[0]["unit"], None
+    unit, timings = compute()
+    disk.store(key, {"unit": unit}, meta)
+    hit = disk.load(key, mmap=True)
+    return (hit[0]["unit"] if hit is not None else unit), timings
 
 
 def _unit_compliance(vertices, faces, fixed, nu):

@@ -165,6 +165,7 @@ def test_cache_is_keyed_without_young_modulus(compliance, monkeypatch):
     again = bem.Compliance.build(vertices, faces, fixed, 3 * E, 0.45)
     np.testing.assert_array_equal(again._unit, compliance._unit)
     assert again.young_modulus == 3 * E
+    assert isinstance(again._unit, np.memmap) and not again._unit.flags.writeable  # shared copy
 
 
 def test_corrupt_cache_is_reported_and_recomputed(compliance):
@@ -172,6 +173,9 @@ def test_corrupt_cache_is_reported_and_recomputed(compliance):
 
     vertices, faces, fixed = compliance.vertices, compliance.faces, compliance.fixed
     key = cache.cache_key("compliance", bem.METHOD_VERSION, vertices, faces, fixed, 0.45)
+    assert compliance.cache_key == key
+    # The fixture maps the cached file: keep a private copy before damaging it in place.
+    reference = np.array(compliance._unit)
     entry = cache.cache_dir() / key
     npy = next(entry.glob("*.npy"))
     data = bytearray(npy.read_bytes())
@@ -179,7 +183,8 @@ def test_corrupt_cache_is_reported_and_recomputed(compliance):
     npy.write_bytes(bytes(data))
     with pytest.warns(cache.CacheWarning):
         rebuilt = bem.Compliance.build(vertices, faces, fixed, E, 0.45)
-    np.testing.assert_array_equal(rebuilt._unit, compliance._unit)
+    np.testing.assert_array_equal(rebuilt._unit, reference)
+    assert rebuilt.timings is not None  # recomputed, not loaded
 
 
 def test_near_and_singular_integration_is_converged(monkeypatch):

@@ -52,6 +52,7 @@ def product_times(compliance, rng):
     for k in LOADED:
         idx = rng.choice(compliance.free, k, replace=False)
         forces = rng.normal(size=(k, 3))
+        compliance.free_displacement(idx, forces)  # warm up
         product = median_time(lambda: compliance.free_displacement(idx, forces), 200)
         block = unit[: 3 * k]
         stream = median_time(lambda: np.add.reduce(block, axis=0), 200)
