@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 
 import numpy as np
 import scipy.linalg
@@ -53,6 +54,8 @@ __all__ = ["solve_mixed", "Compliance", "assemble", "METHOD_VERSION"]
 
 #: Bumped whenever the discretisation changes: part of the cache key of precomputed operators.
 METHOD_VERSION = "vertex-collocation-linear-split-edge/1"
+#: Bumped whenever what a cache entry holds changes (array names, layout): also in the key.
+STORAGE_VERSION = 2
 
 #: A face is "near" a collocation point closer than this many face diameters: subdivided there.
 #: The 7-point rule's error on a face at distance d of diameter h is about (h / d)^6 relative;
@@ -453,7 +456,8 @@ class Compliance:
         if cache:
             from . import cache as disk
 
-            key = disk.cache_key("compliance", METHOD_VERSION, vertices, faces, fixed, float(nu))
+            key = disk.cache_key("compliance", METHOD_VERSION, STORAGE_VERSION, vertices, faces, fixed,
+                                 float(nu))
         unit, timings = _cached(key, lambda: _unit_compliance(vertices, faces, fixed, nu),
                                 {"n": len(vertices), "nu": float(nu)})
         compliance = cls(vertices, faces, fixed, unit, E, nu)
@@ -610,8 +614,11 @@ def _cached(key, compute, meta):
     from . import cache as disk
 
     hit = disk.load(key, mmap=True)
-    if hit is not None:
+    if hit is not None and "unit" in hit[0]:
         return hit[0]["unit"], None
+    if hit is not None:
+        warnings.warn(f"cache entry {key} holds {sorted(hit[0])}, not 'unit': recomputing",
+                      disk.CacheWarning, stacklevel=3)
     unit, timings = compute()
     disk.store(key, {"unit": unit}, meta)
     hit = disk.load(key, mmap=True)

@@ -172,7 +172,8 @@ def test_corrupt_cache_is_reported_and_recomputed(compliance):
     from mjbem import cache
 
     vertices, faces, fixed = compliance.vertices, compliance.faces, compliance.fixed
-    key = cache.cache_key("compliance", bem.METHOD_VERSION, vertices, faces, fixed, 0.45)
+    key = cache.cache_key("compliance", bem.METHOD_VERSION, bem.STORAGE_VERSION, vertices, faces,
+                          fixed, 0.45)
     assert compliance.cache_key == key
     # The fixture maps the cached file: keep a private copy before damaging it in place.
     reference = np.array(compliance._unit)
