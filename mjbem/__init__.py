@@ -7,6 +7,7 @@ _LAZY = {
     "Organ": "organ",
     "Material": "material",
     "SpringLayer": "springs",
+    "load_scene": "scene",
 }
 
 

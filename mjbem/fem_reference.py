@@ -13,23 +13,30 @@ The benchmark (:class:`ClampPatchProblem`, defined here and nowhere else)
     (``d . n ~ -0.8``) and shears (all three components non-zero).
 
 The FEM (:func:`reference_displacement`)
-    * Surface: the analytic shape at geodesic frequency ``refinement``, refined by conforming
-      longest-edge bisection near the clamp curve (edges down to 1/8 of the base size there,
-      growing by 0.3 per unit distance): the clamp edge is a stress singularity (displacement
-      ~ r^(1/2)) and limits the convergence of a uniform mesh to about O(h); grading restores
-      a fast convergence. New vertices are placed on the analytic surface.
-    * Volume: TetGen quality mesh (radius-edge ratio 1.5, dihedral angles >= 12 degrees) that
-      keeps the surface as given; made isoparametric (``MeshTet2``: the boundary mid-edge nodes
-      are moved onto the analytic surface, so the geometry error is O(h^3), not O(h^2)).
-    * Discretization: ``ElementVector(ElementTetP2())``, ``u = 0`` on every boundary degree of
-      freedom with ``x < x_clamp``, the traction integrated over the boundary facets outside
-      the clamp with the field evaluated at the quadrature points.
+    * Surface: a geodesic mesh of the analytic shape (frequency 8), made conforming to the clamp
+      curve (no triangle straddles it) and refined towards it by conforming longest-edge
+      bisection, to edges of ``h_e = 0.08 size / 2**refinement`` on the curve, growing by 0.5 per
+      unit distance from it. New vertices lie on the analytic surface. The clamp edge is a
+      stress singularity (displacement ~ r^(1/2)): it dominates the error, which converges at
+      first order in ``h_e`` (the rest of the mesh matters little: halving the growth rate
+      changes the solution by 5e-5).
+    * Volume: TetGen quality mesh (radius-edge ratio 1.5, dihedral angles >= 12 degrees,
+      interior tetrahedra no larger than the base surface's triangles) that keeps the surface as
+      given; made isoparametric (``MeshTet2``: mid-edge nodes of boundary edges on the analytic
+      surface, O(h^3) geometry; the few flat boundary tetrahedra that this would fold keep
+      straight edges).
+    * Discretization: ``ElementVector(ElementTetP2())``; ``u = 0`` on every boundary node with
+      ``x <= x_clamp``; the traction integrated over the curved boundary facets with the field
+      evaluated at the quadrature points. Linear fields are reproduced exactly and a smooth
+      (Kelvin) solution converges at about h^3 (tests/test_fem_reference.py).
     * Solver: conjugate gradients preconditioned by a two-level p-multigrid (quadratic ->
       linear elements on the same mesh, Chebyshev/block-Jacobi smoothing, the linear coarse
-      problem factorized by SuperLU); SuperLU alone for small systems.
+      problem factorized by SuperLU), 20-40 iterations to a 1e-10 residual; SuperLU alone for
+      tiny systems.
     * Output: the displacement at arbitrary query points (e.g. the vertices of a BEM mesh of
       the same shape, which lie on the analytic surface, within O(h^3) of the curved FEM
       boundary) is read from the quadratic trace on the nearest curved boundary facet.
+    * Optionally (``extrapolate=True``) Richardson extrapolation of two levels, ``2 u_k - u_k-1``.
 
     The FEM solution is computed for ``E = 1`` and cached on disk with :mod:`mjbem.cache`;
     displacement scales exactly with ``1 / E``.
@@ -40,8 +47,8 @@ Limits
     ``ValueError`` is raised for ``nu >= 0.4999``; a mixed (Taylor-Hood P2-P1) formulation would be
     needed there (not implemented).
 
-Convergence (``python -m mjbem.fem_reference``; numbers in the README / docstring of
-:data:`DEFAULT_REFINEMENT`).
+Convergence (``python -m mjbem.fem_reference``): see :func:`convergence_study` and the table
+above :data:`DEFAULT_REFINEMENT`.
 
 Example
 -------
@@ -59,7 +66,7 @@ from functools import cached_property
 import numpy as np
 
 from mjbem._optional import require
-from mjbem.shapes import geodesic_sphere, organ_like
+from mjbem.shapes import geodesic_sphere, organ_like, organ_map
 
 __all__ = [
     "ClampPatchProblem",
@@ -73,22 +80,40 @@ __all__ = [
     "NU_MAX",
 ]
 
-#: Base geodesic frequency of the FEM surface used by :func:`reference_displacement` by default.
-DEFAULT_REFINEMENT = 16
+#: Clamp-edge refinement level of :func:`reference_displacement` by default: edges of 0.25 mm
+#: at the clamp curve of a 10 cm body. The FEM converges at first order in that edge length;
+#: ``python -m mjbem.fem_reference`` (relative L2 change at the free vertices of the 1212-vertex
+#: BEM mesh from the previous level; 2 shared cores):
+#:
+#: ======  ====  =====  ==========  =====  ==========  ============  ===========
+#: shape   nu    level  unknowns    tets   3 -> 4      4 -> 5        time (s)
+#: ======  ====  =====  ==========  =====  ==========  ============  ===========
+#: sphere  0.30  5      480 255     120k   2.5e-3      1.4e-3        78-91
+#: sphere  0.45  5      480 255     120k   2.7e-3      1.5e-3        117
+#: organ   0.30  5      271 875      68k   3.7e-3      1.9e-3        126-152
+#: organ   0.45  5      271 875      68k   4.1e-3      2.1e-3        126
+#: ======  ====  =====  ==========  =====  ==========  ============  ===========
+#:
+#: (sphere, nu = 0.3, level 5 -> 6: 7.8e-4.) So level 5 is within about 0.15-0.25 % of the
+#: converged displacement; ``extrapolate=True`` (levels 4 and 5) within about 0.05-0.1 %.
+#: Peak memory below 3 GB.
+DEFAULT_REFINEMENT = 5
 
 #: Largest Poisson ratio the pure-displacement FEM accepts (see the module docstring).
 NU_MAX = 0.4999
 
 #: Bumped whenever a change alters the cached FEM numbers.
-_METHOD_VERSION = "fem-p2-iso-graded-1"
+_METHOD_VERSION = "fem-p2-iso-conforming-3"
 
 #: Frequency of the surface sampled to locate the body's x extent and the load centre.
 _EXTENT_FREQUENCY = 32
 
-#: Surface grading at the clamp curve: edge length there relative to the base edge length, and
-#: growth of the target edge length per unit distance from the clamp plane.
-_CLAMP_EDGE_RATIO = 0.125
-_GRADING = 0.3
+#: Geodesic frequency of the FEM's base surface mesh (before grading towards the clamp).
+_BASE_FREQUENCY = 8
+#: Edge length at the clamp curve: ``_CLAMP_EDGE_SIZE * size / 2**refinement``.
+_CLAMP_EDGE_SIZE = 0.08
+#: Growth of the target edge length per unit distance from the clamp plane.
+_GRADING = 0.5
 #: A triangle is bisected while its longest edge exceeds this factor times the target length.
 _BISECT_SLACK = 1.4
 #: A point is on the clamp curve when |x - x_clamp| is below this fraction of the body size.
@@ -96,6 +121,11 @@ _ON_CURVE_TOL = 1e-10
 #: Smallest acceptable 2 area / longest edge^2 of a FEM surface triangle (equilateral: 0.87).
 _MIN_TRIANGLE_QUALITY = 0.05
 
+#: Largest interior tetrahedron: a regular one whose edge is this times the base surface edge.
+_INTERIOR_SIZE = 1.0
+#: Curved elements whose Jacobian falls below this fraction of the straight one get straight
+#: edges (see :func:`_untangle`).
+_MIN_JACOBIAN_RATIO = 0.1
 #: TetGen quality switches: radius-edge ratio and minimum dihedral angle (degrees).
 _TETGEN_MINRATIO = 1.5
 _TETGEN_MINDIHEDRAL = 12.0
@@ -104,8 +134,9 @@ _TETGEN_MINDIHEDRAL = 12.0
 _INTORDER_VOLUME = 2
 _INTORDER_TRACTION = 6
 
-#: Systems with more unknowns than this are solved by p-multigrid PCG instead of SuperLU.
-_DIRECT_MAX_DOFS = 20_000
+#: Systems with more unknowns than this are solved by p-multigrid PCG instead of SuperLU (which
+#: needs ~10 s for 11k quadratic-tetrahedron unknowns here, where PCG needs ~1 s).
+_DIRECT_MAX_DOFS = 3_000
 
 #: Relative residual at which PCG stops (far below the discretization error, ~1e-3).
 _PCG_RTOL = 1e-10
@@ -118,24 +149,6 @@ _CHEBYSHEV_LOWER = 1.0 / 15.0
 # --------------------------------------------------------------------------------------------
 # The benchmark problem
 # --------------------------------------------------------------------------------------------
-
-
-def _organ_map(unit: np.ndarray, size: float) -> np.ndarray:
-    """The map from the unit sphere to :func:`mjbem.shapes.organ_like` (same formulas).
-
-    Needed to place new surface points (bisection, mid-edge nodes) exactly on the analytic
-    surface; a test checks that it reproduces ``organ_like``'s vertices bit for bit.
-    """
-    x, y, z = unit.T
-    dimple = 0.35 * np.exp(-((x / 0.45) ** 2 + (z / 0.55) ** 2)) * np.clip(-y, 0.0, None) ** 2
-    y = y + dimple
-    ex, ey, ez = 0.5 * x, 0.32 * y, 0.25 * z
-    bend = 0.9
-    radius = 1.0 / bend
-    angle = ex / radius
-    bx = (radius + ey) * np.sin(angle)
-    by = (radius + ey) * np.cos(angle) - radius
-    return np.column_stack([bx, by, ez]) * size
 
 
 @dataclass(frozen=True)
@@ -181,29 +194,62 @@ class ClampPatchProblem:
 
     # -- geometry ------------------------------------------------------------------------------
 
-    def surface(self, frequency: int) -> tuple[np.ndarray, np.ndarray]:
+    def surface(self, frequency: int, *, conforming: bool = False
+                ) -> tuple[np.ndarray, np.ndarray]:
         """Closed outward triangle mesh of the body at geodesic ``frequency`` (for the BEM).
+
+        Parameters
+        ----------
+        frequency : int
+            Geodesic frequency (``10 m^2 + 2`` vertices).
+        conforming : bool
+            Make the mesh conform to the clamp curve (:func:`_conform_to_clamp`: of each edge
+            crossing the clamp plane the nearer endpoint is moved onto it, or the edge is split
+            there; a few percent more vertices). Then ``clamped(vertices)`` holds exactly the
+            triangles inside the clamp. Without it, the held region of a vertex-defined clamp
+            ends up to an edge length short of the plane, and the benchmark is sensitive to
+            that: moving the clamp plane by 1 mm changes the displacement by 6.5 %.
 
         Returns
         -------
-        vertices : (10 m^2 + 2, 3) float
-            Points on the analytic surface (m).
-        faces : (20 m^2, 3) int
+        vertices : (n, 3) float
+            Points on the analytic surface (m); ``n = 10 m^2 + 2`` unless ``conforming``.
+        faces : (f, 3) int
         """
         if self.shape == "sphere":
-            return geodesic_sphere(frequency, 0.5 * self.size)
-        return organ_like(frequency, self.size)
+            vertices, faces = geodesic_sphere(frequency, 0.5 * self.size)
+        else:
+            vertices, faces = organ_like(frequency, self.size)
+        if not conforming:
+            return vertices, faces
+        unit = self._preimages(frequency, vertices)
+        unit, faces = _conform_to_clamp(self, unit, faces)
+        return self.surface_map(unit), faces
+
+    def _preimages(self, frequency: int, vertices: np.ndarray) -> np.ndarray:
+        """Unit-sphere points that :meth:`surface_map` takes to ``surface(frequency)``."""
+        if self.shape == "sphere":
+            return vertices / (0.5 * self.size)
+        from mjbem import shapes
+
+        relaxed = getattr(shapes, "_relaxed_parameters", None)  # organ_like's parameters
+        unit = np.array(relaxed(int(frequency))[0] if relaxed else geodesic_sphere(frequency)[0])
+        if not np.allclose(self.surface_map(unit), vertices, rtol=0, atol=1e-12 * self.size):
+            raise RuntimeError("cannot recover the parameters of organ_like's vertices")
+        return unit
 
     def surface_map(self, unit: np.ndarray) -> np.ndarray:
         """Map points of the unit sphere, ``(m, 3)``, onto the body's analytic surface (m)."""
         unit = np.asarray(unit, dtype=float)
         if self.shape == "sphere":
             return 0.5 * self.size * unit
-        return _organ_map(unit, self.size)
+        return organ_map(unit, self.size)
 
     @cached_property
     def _extent(self) -> tuple[float, float, np.ndarray]:
-        vertices, _ = self.surface(_EXTENT_FREQUENCY)
+        # Sampled on the mapped geodesic sphere (not on self.surface, whose vertex placement
+        # may change): the definition of the problem must not.
+        vertices = self.surface_map(geodesic_sphere(_EXTENT_FREQUENCY)[0])
         x = vertices[:, 0]
         return float(x.min()), float(x.max()), vertices[np.argmax(x)].copy()
 
@@ -232,7 +278,8 @@ class ClampPatchProblem:
     # -- boundary conditions -------------------------------------------------------------------
 
     def clamped(self, points: np.ndarray) -> np.ndarray:
-        """Which points are held: ``x < x_clamp``.
+        """Which points are held: ``x <= x_clamp`` (to round-off: points put on the clamp curve
+        by ``surface(..., conforming=True)`` are held).
 
         Parameters
         ----------
@@ -243,7 +290,7 @@ class ClampPatchProblem:
         (m,) bool
         """
         points = np.asarray(points, dtype=float)
-        return points[..., 0] < self.x_clamp
+        return points[..., 0] <= self.x_clamp + _ON_CURVE_TOL * self.size
 
     def traction(self, points: np.ndarray) -> np.ndarray:
         """The patch traction ``p0 exp(-(|y - c| / w)^2) d`` at ``points``.
@@ -329,6 +376,12 @@ def _on_clamp_curve(problem: ClampPatchProblem, vertices: np.ndarray) -> np.ndar
     return np.abs(vertices[:, 0] - problem.x_clamp) <= _ON_CURVE_TOL * problem.size
 
 
+def _clamp_side(problem: ClampPatchProblem, vertices: np.ndarray) -> np.ndarray:
+    """``x - x_clamp``, set to exactly 0 on the clamp curve."""
+    g = vertices[:, 0] - problem.x_clamp
+    return np.where(_on_clamp_curve(problem, vertices), 0.0, g)
+
+
 def _project_to_clamp(problem: ClampPatchProblem, unit: np.ndarray) -> np.ndarray:
     """Move unit-sphere preimages so that their surface points lie on the clamp plane.
 
@@ -362,7 +415,7 @@ def _conform_to_clamp(problem: ClampPatchProblem, unit: np.ndarray, faces: np.nd
     three). Afterwards no edge crosses the plane.
     """
     vertices = problem.surface_map(unit)
-    g = vertices[:, 0] - problem.x_clamp
+    g = _clamp_side(problem, vertices)
     edges, _ = _edges_of(faces)
     ga, gb = g[edges[:, 0]], g[edges[:, 1]]
     length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
@@ -372,9 +425,9 @@ def _conform_to_clamp(problem: ClampPatchProblem, unit: np.ndarray, faces: np.nd
     gap = np.minimum(np.abs(ga), np.abs(gb))
     snap = np.zeros(len(unit), dtype=bool)
     snap[nearer[crossing & (gap < 0.25 * length)]] = True
-    on_curve = _on_clamp_curve(problem, vertices)
+    on_curve = g == 0
     while True:  # never three vertices of one triangle on the curve
-        full = np.all((snap | on_curve)[faces], axis=1)
+        full = np.all((snap | on_curve)[faces], axis=1) & np.any(snap[faces], axis=1)
         if not full.any():
             break
         tri = faces[full]
@@ -384,7 +437,7 @@ def _conform_to_clamp(problem: ClampPatchProblem, unit: np.ndarray, faces: np.nd
     if snap.any():
         unit[snap] = _project_to_clamp(problem, unit[snap])
     # Split what still crosses.
-    g = problem.surface_map(unit)[:, 0] - problem.x_clamp
+    g = _clamp_side(problem, problem.surface_map(unit))
     ga, gb = g[edges[:, 0]], g[edges[:, 1]]
     cut = np.flatnonzero(ga * gb < 0)
     if len(cut) == 0:
@@ -407,7 +460,8 @@ def _split_faces(faces, new_vertex_of_edge, vertices):
         raise RuntimeError("a triangle has all three edges crossing the clamp plane")
     rows = np.arange(len(faces))
     # Rotate so that local edge 0 is split (one split edge) or edges 0 and 2 are (two).
-    first = np.where(count == 1, np.argmax(mids >= 0, axis=1), np.argmin(mids >= 0, axis=1) + 1)
+    first = np.where(count == 1, np.argmax(mids >= 0, axis=1),
+                     (np.argmin(mids >= 0, axis=1) + 2) % 3)
     rot = (first[:, None] + np.arange(3)) % 3
     a, b, c = (faces[rows, rot[:, k]] for k in range(3))
     m, p = mids[rows, rot[:, 0]], mids[rows, rot[:, 2]]
@@ -424,14 +478,15 @@ def _split_faces(faces, new_vertex_of_edge, vertices):
     return np.vstack(out)
 
 
-def graded_surface(problem: ClampPatchProblem, refinement: int):
-    """The FEM's surface: geodesic frequency ``refinement``, conforming to the clamp curve and
-    refined towards it.
+def graded_surface(problem: ClampPatchProblem, refinement: int,
+                   base_frequency: int | None = None):
+    """The FEM's surface: geodesic, conforming to the clamp curve and refined towards it.
 
-    The base mesh is made conforming to the clamp curve (:func:`_conform_to_clamp`), then bisected
-    where its edges exceed the target length ``min(h0, h0 / 8 + 0.3 d)`` (``d``: distance from
-    the clamp plane); midpoints of edges on the curve are put back on the curve, and a final
-    pass removes the O(h^2) crossings that the curvature of the surface creates.
+    The base mesh (geodesic frequency ``base_frequency``, mean edge ``h0``) is made conforming to
+    the clamp curve (:func:`_conform_to_clamp`), then bisected where its edges exceed the target
+    length ``min(h0, h_e + 0.5 d)``, with ``h_e = 0.08 size / 2**refinement`` and ``d`` the
+    distance from the clamp plane; midpoints of edges on the curve are put back on the curve,
+    and a final pass removes the O(h^2) crossings that the curvature of the surface creates.
 
     Returns
     -------
@@ -442,9 +497,11 @@ def graded_surface(problem: ClampPatchProblem, refinement: int):
     unit : (n, 3) float
         The vertices' preimages on the unit sphere (``problem.surface_map(unit) == vertices``).
     """
-    unit, faces = geodesic_sphere(int(refinement))
+    base_frequency = _BASE_FREQUENCY if base_frequency is None else int(base_frequency)
+    unit, faces = geodesic_sphere(base_frequency)
     vertices = problem.surface_map(unit)
     h0 = _mean_edge(vertices, faces)
+    h_edge = _CLAMP_EDGE_SIZE * problem.size / 2.0 ** int(refinement)
     x_clamp = problem.x_clamp
     unit, faces = _conform_to_clamp(problem, unit, faces)
     vertices = problem.surface_map(unit)
@@ -453,7 +510,7 @@ def graded_surface(problem: ClampPatchProblem, refinement: int):
         x = tri[..., 0]
         straddles = (x.min(axis=1) < x_clamp) & (x.max(axis=1) > x_clamp)
         distance = np.where(straddles, 0.0, np.abs(x - x_clamp).min(axis=1))
-        target = np.minimum(h0, _CLAMP_EDGE_RATIO * h0 + _GRADING * distance)
+        target = np.minimum(h0, h_edge + _GRADING * distance)
         longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
         marked = longest > _BISECT_SLACK * target
         if not marked.any():
@@ -480,7 +537,7 @@ def _check_surface(vertices, faces):
     area2 = np.linalg.norm(normal, axis=1)
     longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
     quality = area2 / longest**2  # 2 area / longest^2: sqrt(3)/2 for equilateral
-    if quality.min() < _MIN_TRIANGLE_QUALITY:
+    if not quality.min() >= _MIN_TRIANGLE_QUALITY:  # also catches NaN
         raise RuntimeError(f"FEM surface has a degenerate triangle (quality {quality.min():.3g})")
     volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
     if volume <= 0:
@@ -491,7 +548,7 @@ def _check_surface(vertices, faces):
     pairs = order.reshape(-1, 2) // 3
     unit_normal = normal / area2[:, None]
     cos = np.einsum("ij,ij->i", unit_normal[pairs[:, 0]], unit_normal[pairs[:, 1]])
-    if cos.min() < 0.0:
+    if not cos.min() > 0.0:
         raise RuntimeError(f"FEM surface folds over (dihedral cosine {cos.min():.3g})")
 
 
@@ -500,18 +557,23 @@ def _mean_edge(vertices, faces) -> float:
     return float(np.linalg.norm(e, axis=-1).mean())
 
 
-def _tet_mesh(problem: ClampPatchProblem, refinement: int):
+def _tet_mesh(problem: ClampPatchProblem, refinement: int, base_frequency: int | None = None):
     """Isoparametric quadratic tetrahedral mesh of the body; returns ``(MeshTet2, MeshTet1)``."""
     tetgen = require("tetgen", "fem")
     skfem = require("skfem", "fem")
 
-    vertices, faces, unit = graded_surface(problem, refinement)
+    base_frequency = _BASE_FREQUENCY if base_frequency is None else int(base_frequency)
+    vertices, faces, unit = graded_surface(problem, refinement, base_frequency)
+    h0 = _mean_edge(*problem.surface(base_frequency))
     tg = tetgen.TetGen(vertices, faces.astype(np.int32))
     nodes, tets, *_ = tg.tetrahedralize(
         quality=True,
         nobisect=True,  # keep the analytic surface vertices and triangles as they are
         minratio=_TETGEN_MINRATIO,
         mindihedral=_TETGEN_MINDIHEDRAL,
+        # Interior tetrahedra no larger than a regular one of edge _INTERIOR_SIZE * h0.
+        fixedvolume=True,
+        maxvolume=(_INTERIOR_SIZE * h0) ** 3 / (6.0 * np.sqrt(2.0)),
     )
     if not np.array_equal(nodes[: len(vertices)], vertices):
         raise RuntimeError("TetGen did not keep the surface vertices first and unchanged")
@@ -530,10 +592,59 @@ def _tet_mesh(problem: ClampPatchProblem, refinement: int):
     edge = dofs[dofs >= nv] - nv
     a, b = mesh1.edges[:, edge]
     mid = unit[a] + unit[b]
+    mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+    on_curve = _on_clamp_curve(problem, vertices)
+    along = on_curve[a] & on_curve[b]  # edges along the clamp curve keep their midpoint on it
+    if along.any():
+        mid[along] = _project_to_clamp(problem, mid[along])
     doflocs = mesh2.doflocs.copy()
-    doflocs[:, nv + edge] = problem.surface_map(mid / np.linalg.norm(mid, axis=1,
-                                                                      keepdims=True)).T
-    return skfem.MeshTet2(doflocs, mesh2.t), mesh1
+    doflocs[:, nv + edge] = problem.surface_map(mid).T
+    return _untangle(skfem, mesh2, mesh1, doflocs, nv + edge), mesh1
+
+
+def _untangle(skfem, mesh2, mesh1, doflocs, moved):
+    """The curved mesh, with the moved mid-edge nodes of badly distorted elements put back
+    on their chords.
+
+    TetGen may leave flat tetrahedra against the surface (four surface vertices, small height);
+    curving their edges onto the surface can fold them (Jacobian <= 0 somewhere). Such an element
+    (Jacobian below ``_MIN_JACOBIAN_RATIO`` of its straight one at some sample point) gets
+    straight edges; the surface there is the chord, an O(h^2) geometry error on a few facets.
+    """
+    from skfem.quadrature import get_quadrature
+    from skfem.refdom import RefTet
+
+    xq, _ = get_quadrature(RefTet, 4)
+    corners = np.array([[0.0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    samples = np.hstack([xq, corners, 0.5 * (corners[:, [0, 0, 0, 1, 1, 2]]
+                                             + corners[:, [1, 2, 3, 2, 3, 3]])])
+    element = skfem.ElementTetP2()
+    # Reference gradients of the ten shape functions at the samples, (10, 3, ns).
+    grads = np.stack([element.lbasis(samples, i)[1] for i in range(10)])
+    element_dofs = mesh2.dofs.element_dofs  # (10, ne): the mesh's own P2 node numbering
+
+    def jacobians(locs):
+        df = np.einsum("kae,abs->kbes", locs[:, element_dofs], grads)  # (3, 3, ne, ns)
+        return np.linalg.det(np.moveaxis(df, (0, 1), (-2, -1)))  # (ne, ns)
+
+    straight = jacobians(mesh2.doflocs)
+    chord = mesh2.doflocs
+    is_moved = np.zeros(doflocs.shape[1], dtype=bool)
+    is_moved[moved] = True
+    for _ in range(10):
+        curved = is_moved[element_dofs].any(axis=0)  # straight elements are left as they are
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = jacobians(doflocs[:, :]) / np.abs(straight).mean(axis=1, keepdims=True)
+        bad = np.flatnonzero(curved & ~(ratio.min(axis=1) >= _MIN_JACOBIAN_RATIO))
+        if len(bad) == 0:
+            mesh = skfem.MeshTet2(doflocs, mesh2.t)
+            mesh.n_straightened = int((~is_moved[moved]).sum())
+            return mesh
+        nodes = np.unique(element_dofs[:, bad])
+        nodes = nodes[is_moved[nodes]]
+        doflocs[:, nodes] = chord[:, nodes]
+        is_moved[nodes] = False
+    raise RuntimeError("could not untangle the curved FEM mesh")
 
 
 # --------------------------------------------------------------------------------------------
@@ -602,7 +713,8 @@ class _TwoLevel:
         self.p = prolong[:, keep].tocsr()
         self.pt = self.p.T.tocsr()
         coarse = (self.pt @ a @ self.p).tocsc()
-        self.lu = splu(coarse, permc_spec="MMD_AT_PLUS_A")
+        # COLAMD: 10x faster to factorize here than MMD_AT_PLUS_A, and faster solves.
+        self.lu = splu(coarse, permc_spec="COLAMD")
         self.n_coarse = coarse.shape[0]
         # 3x3 block Jacobi: a node's three components are free or fixed together, so the free
         # unknowns come in consecutive triples.
@@ -712,8 +824,8 @@ def _check_material(young_modulus: float | None, poisson_ratio: float) -> None:
 
 
 def solve_fem(problem: ClampPatchProblem, poisson_ratio: float,
-              refinement: int = DEFAULT_REFINEMENT, *, solver: str = "auto",
-              verbose: bool = False) -> FemSolution:
+              refinement: int = DEFAULT_REFINEMENT, *, base_frequency: int | None = None,
+              solver: str = "auto", verbose: bool = False) -> FemSolution:
     """Solve the benchmark by P2 FEM for ``E = 1`` (no cache; see :func:`fem_solution`).
 
     Parameters
@@ -722,7 +834,10 @@ def solve_fem(problem: ClampPatchProblem, poisson_ratio: float,
     poisson_ratio : float
         In ``(-1, 0.4999)``.
     refinement : int
-        Base geodesic frequency of the FEM surface (graded towards the clamp curve).
+        Refinement level at the clamp curve: edges of ``0.08 size / 2**refinement`` there (the
+        clamp edge is a stress singularity and dominates the discretization error).
+    base_frequency : int, optional
+        Geodesic frequency of the base surface mesh (default ``_BASE_FREQUENCY`` = 8).
     solver : {"auto", "direct", "pcg"}
         SuperLU, p-multigrid preconditioned CG, or SuperLU up to ``_DIRECT_MAX_DOFS`` unknowns.
     verbose : bool
@@ -733,43 +848,94 @@ def solve_fem(problem: ClampPatchProblem, poisson_ratio: float,
     FemSolution
     """
     _check_material(None, poisson_ratio)
+    t0 = time.perf_counter()
+    mesh, mesh1 = _tet_mesh(problem, int(refinement), base_frequency)
+    mesh_s = time.perf_counter() - t0
+    # Held: boundary dofs with x <= x_clamp (to round-off): the surface mesh conforms to the
+    # clamp curve, so these are exactly the dofs of the facets inside the clamp.
+    x_hold = problem.x_clamp + _ON_CURVE_TOL * problem.size
+    sol = solve_elasticity(
+        mesh, mesh1, 1.0, poisson_ratio,
+        held=lambda x: x[:, 0] <= x_hold,
+        traction=lambda x, n: problem.traction(x),
+        solver=solver,
+    )
+    sol.meta.update(problem=problem.key(), refinement=int(refinement),
+                    base_frequency=_BASE_FREQUENCY if base_frequency is None else int(base_frequency),
+                    mesh_s=mesh_s,
+                    method=_METHOD_VERSION, n_straightened=int(getattr(mesh, "n_straightened", 0)))
+    if verbose:
+        m = sol.meta
+        print(
+            f"  FEM {problem.shape} nu={poisson_ratio} refinement={refinement}: "
+            f"{m['n_tets']} tets, {m['n_free']} unknowns, mesh {mesh_s:.1f} s, "
+            f"assembly {m['assembly_s']:.1f} s, {m['solver']} solve {m['solve_s']:.1f} s"
+            + (f" ({m['iterations']} iterations)" if m["iterations"] else ""),
+            flush=True,
+        )
+    return sol
+
+
+def solve_elasticity(mesh, mesh1, young_modulus: float, poisson_ratio: float, *, held,
+                     traction, u_held=None, solver: str = "auto",
+                     intorder: int | None = None) -> FemSolution:
+    """P2 linear elasticity on an (isoparametric) tetrahedral mesh with mixed conditions.
+
+    Parameters
+    ----------
+    mesh : skfem.MeshTet2
+        The quadratic mesh (``mesh1``: its linear counterpart, same vertices and tetrahedra).
+    young_modulus, poisson_ratio : float
+    held : callable
+        ``held(x (m, 3)) -> (m,) bool`` on boundary node locations: those nodes get ``u_held``.
+        A boundary facet all of whose six nodes are held carries no traction.
+    traction : callable
+        ``traction(x (..., 3), n (..., 3)) -> (..., 3)``: the traction (Pa) at quadrature points
+        of the other boundary facets, with their outward unit normals.
+    u_held : callable, optional
+        ``u_held(x (m, 3)) -> (m, 3)``: prescribed displacement of held nodes; 0 by default.
+    solver : {"auto", "direct", "pcg"}
+    intorder : int, optional
+        Volume quadrature order (default ``_INTORDER_VOLUME`` = 2: exact for straight P2
+        elements; curved ones need 4 to reproduce linear fields to round-off, 2 gives ~1e-6).
+
+    Returns
+    -------
+    FemSolution
+        Boundary trace of the solution, with sizes and timings in ``meta``.
+    """
+    _check_material(young_modulus, poisson_ratio)
     if solver not in ("auto", "direct", "pcg"):
         raise ValueError(f"solver must be 'auto', 'direct' or 'pcg', got {solver!r}")
     skfem = require("skfem", "fem")
     from skfem.models.elasticity import lame_parameters
 
-    timings = {}
     t0 = time.perf_counter()
-    mesh, mesh1 = _tet_mesh(problem, int(refinement))
-    timings["mesh_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
+    intorder = _INTORDER_VOLUME if intorder is None else int(intorder)
     element = skfem.ElementVector(skfem.ElementTetP2())
-    basis = skfem.Basis(mesh, element, intorder=_INTORDER_VOLUME)
-    scalar_basis = skfem.Basis(mesh, skfem.ElementTetP2(), intorder=_INTORDER_VOLUME)
-    lam, mu = lame_parameters(1.0, poisson_ratio)
+    basis = skfem.Basis(mesh, element, intorder=intorder)
+    scalar_basis = skfem.Basis(mesh, skfem.ElementTetP2(), intorder=intorder)
+    lam, mu = lame_parameters(young_modulus, poisson_ratio)
     stiffness = _stiffness(scalar_basis, basis, lam, mu)
 
-    x_clamp = problem.x_clamp
-    boundary_dofs = basis.get_dofs().flatten()
-    fixed = boundary_dofs[basis.doflocs[0, boundary_dofs] < x_clamp]
-    # Load every boundary facet that is not entirely inside the clamp (the traction is ~1e-6 p0
-    # at the clamp anyway; the rows of fixed unknowns are dropped below).
-    bfacets = mesh.boundary_facets()
-    in_clamp = np.all(mesh1.p[0, mesh1.facets[:, bfacets]] < x_clamp, axis=0)
-    facet_basis = skfem.FacetBasis(mesh, element, facets=bfacets[~in_clamp],
-                                   intorder=_INTORDER_TRACTION)
+    # Boundary nodes (vertices and mid-edge nodes), all three components of each together.
+    boundary_dofs = np.unique(basis.get_dofs().flatten())
+    node_dofs = boundary_dofs.reshape(-1, 3)  # consecutive component triples
+    if not np.all(node_dofs == node_dofs[:, :1] + np.arange(3)):
+        raise RuntimeError("unexpected degree-of-freedom layout")
+    locations = basis.doflocs[:, node_dofs[:, 0]].T
+    is_held = np.asarray(held(locations), dtype=bool)
+    fixed = node_dofs[is_held].ravel()
+    u = np.zeros(basis.N)
+    if u_held is not None and is_held.any():
+        u[node_dofs[is_held]] = np.asarray(u_held(locations[is_held]), dtype=float)
 
-    def _load(v, w):
-        t = problem.traction(np.moveaxis(np.asarray(w.x), 0, -1))  # (nf, nqp, 3)
-        return t[..., 0] * v[0] + t[..., 1] * v[1] + t[..., 2] * v[2]
-
-    load = skfem.asm(skfem.LinearForm(_load), facet_basis)
+    load = _traction_load(mesh, mesh1, basis, held, traction)
     free = np.setdiff1d(np.arange(basis.N), fixed)
     k_ff = stiffness[free][:, free].tocsr()
-    f_f = load[free]
+    f_f = load[free] - stiffness[free][:, fixed] @ u[fixed]
     del stiffness
-    timings["assembly_s"] = time.perf_counter() - t0
+    assembly_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     method = solver
@@ -781,47 +947,86 @@ def solve_fem(problem: ClampPatchProblem, poisson_ratio: float,
         u_f, iterations = spsolve(k_ff.tocsc(), f_f, permc_spec="MMD_AT_PLUS_A"), 0
     else:
         u_f, iterations = _pcg_p_multigrid(k_ff, f_f, basis, mesh1, free)
-    timings["solve_s"] = time.perf_counter() - t0
-    u = np.zeros(basis.N)
+    solve_s = time.perf_counter() - t0
     u[free] = u_f
     if not np.all(np.isfinite(u)):
         raise RuntimeError("FEM solve produced non-finite displacements")
 
     facet_points, facet_u = _boundary_trace(mesh, mesh1, basis, u)
     meta = dict(
-        problem=problem.key(), poisson_ratio=float(poisson_ratio), refinement=int(refinement),
+        poisson_ratio=float(poisson_ratio), young_modulus=float(young_modulus),
         n_tets=int(mesh.t.shape[1]), n_vertices=int(mesh1.nvertices),
         n_surface_triangles=int(len(facet_points)), n_dofs=int(basis.N), n_free=int(len(free)),
-        nnz=int(k_ff.nnz), solver=method, iterations=int(iterations), method=_METHOD_VERSION,
-        **timings,
+        nnz=int(k_ff.nnz), solver=method, iterations=int(iterations), assembly_s=assembly_s,
+        solve_s=solve_s, work=float(load @ u),  # external work f . u (twice the energy if u_held = 0)
     )
-    if verbose:
-        print(
-            f"  FEM {problem.shape} nu={poisson_ratio} refinement={refinement}: "
-            f"{meta['n_tets']} tets, {meta['n_free']} unknowns, mesh {timings['mesh_s']:.1f} s, "
-            f"assembly {timings['assembly_s']:.1f} s, {method} solve {timings['solve_s']:.1f} s"
-            + (f" ({iterations} iterations)" if iterations else ""),
-            flush=True,
-        )
     return FemSolution(facet_points, facet_u, meta)
 
 
-def _boundary_trace(mesh, mesh1, basis, u):
-    """Nodes and displacement of the six-node boundary facets, ``(nf, 6, 3)`` each."""
+def _traction_load(mesh, mesh1, basis, held, traction):
+    """Load vector of a traction field on the curved boundary facets not entirely held.
+
+    Integrated directly on the six-node facets (quadrature of degree 6 on each, the field
+    evaluated at the mapped points, ``n dS = x_xi x x_eta``), which avoids inverting the
+    isoparametric element maps.
+    """
+    from skfem.quadrature import get_quadrature
+    from skfem.refdom import RefTri
+
+    points, dofs, opposite = _boundary_facets(mesh, mesh1, basis)
+    node_held = np.asarray(held(points.reshape(-1, 3)), dtype=bool).reshape(-1, 6)
+    loaded = ~node_held.all(axis=1)  # a facet with any free node carries its traction
+    points, dofs, opposite = points[loaded], dofs[loaded], opposite[loaded]
+    xq, wq = get_quadrature(RefTri, _INTORDER_TRACTION)
+    n, dxi, deta = _p2_triangle(xq[0], xq[1], derivatives=True)  # (q, 6)
+    x = np.einsum("qa,fak->fqk", n, points)
+    normal_area = np.cross(np.einsum("qa,fak->fqk", dxi, points),
+                           np.einsum("qa,fak->fqk", deta, points))
+    # Orient outwards: away from the vertex of the owning tetrahedron opposite the facet.
+    outward = np.sign(np.einsum("fk,fk->f", normal_area[:, 0], _corner_mean(points) - opposite))
+    normal_area *= outward[:, None, None]
+    area = np.linalg.norm(normal_area, axis=-1)
+    t = np.asarray(traction(x, normal_area / area[..., None]), dtype=float)  # (f, q, 3)
+    local = np.einsum("fqk,qa,fq,q->fak", t, n, area, wq)  # (f, 6, 3)
+    load = np.zeros(basis.N)
+    np.add.at(load, dofs.ravel(), local.ravel())
+    return load
+
+
+def _corner_mean(points):
+    """Centroid of the three corners of six-node facets, ``(f, 3)``."""
+    return points[:, :3].mean(axis=1)
+
+
+def _boundary_facets(mesh, mesh1, basis):
+    """Six-node boundary facets: node positions ``(f, 6, 3)``, their vector dofs ``(f, 6, 3)``
+    (corners, then the mid-nodes of sides 01, 12, 20) and the opposite vertex of the owning
+    tetrahedron ``(f, 3)``."""
     nv = mesh1.nvertices
-    fv = mesh1.facets[:, mesh1.boundary_facets()].T  # (nf, 3)
+    bf = mesh1.boundary_facets()
+    fv = mesh1.facets[:, bf].T  # (nf, 3)
     edges = np.sort(mesh1.edges, axis=0)
     edge_key = edges[0].astype(np.int64) * nv + edges[1]
     order = np.argsort(edge_key)
-    sides = np.sort(np.stack([fv, np.roll(fv, -1, axis=1)], axis=-1), axis=-1)  # (0,1),(1,2),(2,0)
+    sides = np.sort(np.stack([fv, np.roll(fv, -1, axis=1)], axis=-1), axis=-1)
     side_key = sides[..., 0].astype(np.int64) * nv + sides[..., 1]
     side_edge = order[np.clip(np.searchsorted(edge_key[order], side_key), 0, len(order) - 1)]
     if not np.array_equal(edge_key[side_edge], side_key):
         raise RuntimeError("boundary facet edges not found in the mesh")
     dofs = np.concatenate([basis.nodal_dofs[:, fv], basis.edge_dofs[:, side_edge]], axis=-1)
     points = np.concatenate([mesh.doflocs[:, fv], mesh.doflocs[:, nv + side_edge]], axis=-1)
+    tet = mesh1.t[:, mesh1.f2t[0, bf]].T  # (nf, 4)
+    other = tet[~(tet[:, :, None] == fv[:, None, :]).any(axis=2)]
+    if other.shape != (len(bf),):
+        raise RuntimeError("could not find the tetrahedra that own the boundary facets")
     return (np.ascontiguousarray(np.moveaxis(points, 0, -1)),
-            np.ascontiguousarray(np.moveaxis(u[dofs], 0, -1)))
+            np.ascontiguousarray(np.moveaxis(dofs, 0, -1)), mesh1.p[:, other].T)
+
+
+def _boundary_trace(mesh, mesh1, basis, u):
+    """Nodes and displacement of the six-node boundary facets, ``(nf, 6, 3)`` each."""
+    points, dofs, _ = _boundary_facets(mesh, mesh1, basis)
+    return points, np.ascontiguousarray(u[dofs])
 
 
 def _p2_triangle(xi, eta, derivatives: bool = False):
@@ -891,35 +1096,41 @@ def _locate_on_facets(facet_points, points, candidates: int = 8, newton_steps: i
 # --------------------------------------------------------------------------------------------
 
 
-def _cache_key(problem: ClampPatchProblem, poisson_ratio: float, refinement: int) -> str:
+def _cache_key(problem: ClampPatchProblem, poisson_ratio: float, refinement: int,
+               base_frequency: int | None = None) -> str:
     from mjbem import cache
 
+    base_frequency = _BASE_FREQUENCY if base_frequency is None else int(base_frequency)
     p = problem.key()
     digest = cache.cache_key(
         "fem-reference", _METHOD_VERSION, p["shape"], float(p["size"]),
         float(p["clamp_fraction"]), float(p["width_fraction"]), float(p["p0"]),
-        [float(v) for v in p["direction"]], float(poisson_ratio), int(refinement),
-        _CLAMP_EDGE_RATIO, _GRADING, _BISECT_SLACK, _TETGEN_MINRATIO, _TETGEN_MINDIHEDRAL,
+        [float(v) for v in p["direction"]], float(problem.x_clamp),
+        [float(v) for v in problem.centre], float(poisson_ratio), int(refinement),
+        base_frequency, _CLAMP_EDGE_SIZE, _GRADING, _BISECT_SLACK, _INTERIOR_SIZE,
+        _MIN_JACOBIAN_RATIO, _TETGEN_MINRATIO,
+        _TETGEN_MINDIHEDRAL,
         _INTORDER_VOLUME, _INTORDER_TRACTION,
     )
     return f"fem-{digest}"
 
 
 def fem_solution(problem: ClampPatchProblem, poisson_ratio: float,
-                 refinement: int = DEFAULT_REFINEMENT, *, use_cache: bool = True,
-                 verbose: bool = False) -> FemSolution:
+                 refinement: int = DEFAULT_REFINEMENT, *, base_frequency: int | None = None,
+                 use_cache: bool = True, verbose: bool = False) -> FemSolution:
     """The FEM solution of ``problem`` for ``E = 1`` (see :func:`solve_fem`), cached on disk
     with :mod:`mjbem.cache` (``$MJBEM_CACHE_DIR`` or ``~/.cache/mjbem``)."""
     from mjbem import cache
 
     _check_material(None, poisson_ratio)
-    key = _cache_key(problem, poisson_ratio, refinement)
+    key = _cache_key(problem, poisson_ratio, refinement, base_frequency)
     if use_cache:
         entry = cache.load(key)
         if entry is not None:
             arrays, meta = entry
             return FemSolution(arrays["facet_points"], arrays["facet_u"], meta)
-    sol = solve_fem(problem, poisson_ratio, refinement, verbose=verbose)
+    sol = solve_fem(problem, poisson_ratio, refinement, base_frequency=base_frequency,
+                    verbose=verbose)
     if use_cache:
         cache.store(key, {"facet_points": sol.facet_points, "facet_u": sol.facet_u}, sol.meta)
     return sol
@@ -927,6 +1138,7 @@ def fem_solution(problem: ClampPatchProblem, poisson_ratio: float,
 
 def reference_displacement(problem: ClampPatchProblem, young_modulus: float, poisson_ratio: float,
                            points: np.ndarray, *, refinement: int = DEFAULT_REFINEMENT,
+                           extrapolate: bool = False, base_frequency: int | None = None,
                            use_cache: bool = True, verbose: bool = False) -> np.ndarray:
     """FEM reference displacement of ``problem`` at surface ``points``.
 
@@ -941,8 +1153,13 @@ def reference_displacement(problem: ClampPatchProblem, young_modulus: float, poi
         Query points on the analytic surface (m), e.g. BEM mesh vertices from
         ``problem.surface(frequency)``.
     refinement : int
-        Base frequency of the FEM surface; :data:`DEFAULT_REFINEMENT` is converged to well
-        below 0.5 %.
+        Clamp-edge refinement level (edges of ``0.08 size / 2**refinement`` at the clamp curve);
+        :data:`DEFAULT_REFINEMENT` is within about 0.2 % of the converged displacement.
+    extrapolate : bool
+        Richardson-extrapolate levels ``refinement - 1`` and ``refinement`` with the observed
+        first-order convergence (``2 u_k - u_(k-1)``): about 4x more accurate, twice the cost.
+    base_frequency : int, optional
+        Geodesic frequency of the FEM's base surface (default 8).
     use_cache : bool
         Read and write the on-disk cache.
 
@@ -955,8 +1172,12 @@ def reference_displacement(problem: ClampPatchProblem, young_modulus: float, poi
     points = np.asarray(points, dtype=float)
     if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
         raise ValueError(f"points must be a finite (m, 3) array, got shape {points.shape}")
-    sol = fem_solution(problem, poisson_ratio, refinement, use_cache=use_cache, verbose=verbose)
-    return sol.displacement(points, young_modulus)
+    kwargs = dict(base_frequency=base_frequency, use_cache=use_cache, verbose=verbose)
+    u = fem_solution(problem, poisson_ratio, refinement, **kwargs).displacement(points)
+    if extrapolate:
+        coarse = fem_solution(problem, poisson_ratio, refinement - 1, **kwargs)
+        u = 2.0 * u - coarse.displacement(points)
+    return u / young_modulus
 
 
 def relative_l2(u, reference, mask=None) -> float:
@@ -968,21 +1189,23 @@ def relative_l2(u, reference, mask=None) -> float:
 
 
 def bem_vs_fem_error(problem: ClampPatchProblem, frequency: int, young_modulus: float,
-                     poisson_ratio: float, *, refinement: int = DEFAULT_REFINEMENT) -> float:
+                     poisson_ratio: float, *, refinement: int = DEFAULT_REFINEMENT,
+                     extrapolate: bool = False, conforming: bool = False) -> float:
     """Relative L2 error of the BEM surface displacement against the FEM reference.
 
-    The BEM (:func:`mjbem.bem.solve_mixed`) is solved on ``problem.surface(frequency)`` with
-    ``fixed = problem.clamped(vertices)``, ``u_fixed = 0`` and ``t_free = problem.traction``
-    at the vertices; the error is ``|u_bem - u_fem| / |u_fem|`` over the free vertices.
+    The BEM (:func:`mjbem.bem.solve_mixed`) is solved on ``problem.surface(frequency,
+    conforming=conforming)`` with ``fixed = problem.clamped(vertices)``, ``u_fixed = 0`` and
+    ``t_free = problem.traction`` at the vertices; the error is ``|u_bem - u_fem| / |u_fem|``
+    over the free vertices.
     """
     from mjbem import bem
 
-    vertices, faces = problem.surface(frequency)
+    vertices, faces = problem.surface(frequency, conforming=conforming)
     fixed = problem.clamped(vertices)
     u_bem, _ = bem.solve_mixed(vertices, faces, fixed, np.zeros_like(vertices),
                                problem.traction(vertices), young_modulus, poisson_ratio)
     u_fem = reference_displacement(problem, young_modulus, poisson_ratio, vertices,
-                                   refinement=refinement)
+                                   refinement=refinement, extrapolate=extrapolate)
     return relative_l2(u_bem, u_fem, ~fixed)
 
 
@@ -992,51 +1215,74 @@ def bem_vs_fem_error(problem: ClampPatchProblem, frequency: int, young_modulus: 
 
 
 def convergence_study(shapes=("sphere", "organ"), poisson_ratios=(0.3, 0.45),
-                      refinements=(8, 12, 16), query_frequency: int = 11,
+                      refinements=(3, 4, 5), query_frequencies=(9, 11),
                       use_cache: bool = True) -> list[dict]:
-    """Relative L2 change of the surface displacement (at the BEM vertices of
-    ``query_frequency``, free ones) between successive FEM refinements, and against the finest."""
+    """How the surface displacement changes with the FEM refinement.
+
+    For each shape, nu and refinement level: sizes, times, and the relative L2 change of the
+    displacement at the free vertices of the BEM meshes ``problem.surface(m)`` for ``m`` in
+    ``query_frequencies``, from the previous level; with three or more levels also the change
+    between successive Richardson extrapolations ``2 u_k - u_(k-1)``.
+    """
     rows = []
     for shape in shapes:
         problem = ClampPatchProblem(shape)
-        vertices, _ = problem.surface(query_frequency)
-        free = ~problem.clamped(vertices)
+        queries = {}
+        for m in query_frequencies:
+            vertices, _ = problem.surface(m)
+            queries[m] = (vertices, ~problem.clamped(vertices))
         for nu in poisson_ratios:
-            solutions = [fem_solution(problem, nu, r, use_cache=use_cache, verbose=True)
-                         for r in refinements]
-            u = [s.displacement(vertices) for s in solutions]
-            for i, (r, s) in enumerate(zip(refinements, solutions)):
-                row = dict(shape=shape, nu=nu, refinement=r, n_tets=s.meta["n_tets"],
-                           n_free=s.meta["n_free"], time_s=s.meta["mesh_s"]
-                           + s.meta["assembly_s"] + s.meta["solve_s"],
-                           iterations=s.meta["iterations"])
-                row["change_from_previous"] = relative_l2(u[i - 1], u[i], free) if i else None
-                row["diff_to_finest"] = relative_l2(u[i], u[-1], free) if i < len(u) - 1 else None
+            u = []
+            for i, level in enumerate(refinements):
+                sol = fem_solution(problem, nu, level, use_cache=use_cache, verbose=True)
+                u.append({m: sol.displacement(v) for m, (v, _) in queries.items()})
+                meta = sol.meta
+                row = dict(shape=shape, nu=nu, refinement=level, n_tets=meta["n_tets"],
+                           n_free=meta["n_free"], iterations=meta["iterations"],
+                           time_s=meta["mesh_s"] + meta["assembly_s"] + meta["solve_s"])
+                for m, (_, free) in queries.items():
+                    row[f"change_{m}"] = (relative_l2(u[-2][m], u[-1][m], free) if i else None)
                 rows.append(row)
+            # Richardson: change between the extrapolations of successive pairs.
+            for j in range(1, len(refinements) - 1):
+                for m, (_, free) in queries.items():
+                    a = 2.0 * u[j][m] - u[j - 1][m]
+                    b = 2.0 * u[j + 1][m] - u[j][m]
+                    rows[-len(refinements) + j + 1][f"richardson_change_{m}"] = relative_l2(a, b, free)
     return rows
 
 
 def _main(argv=None) -> None:
     import argparse
 
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        description="Convergence of the FEM reference of the clamped-body patch-load benchmark.")
     parser.add_argument("--shapes", nargs="+", default=["sphere", "organ"])
     parser.add_argument("--nu", nargs="+", type=float, default=[0.3, 0.45])
-    parser.add_argument("--refinements", nargs="+", type=int, default=[8, 12, 16])
-    parser.add_argument("--query-frequency", type=int, default=11)
+    parser.add_argument("--refinements", nargs="+", type=int, default=[3, 4, 5])
+    parser.add_argument("--query-frequencies", nargs="+", type=int, default=[9, 11])
     parser.add_argument("--no-cache", action="store_true")
     args = parser.parse_args(argv)
-    rows = convergence_study(args.shapes, args.nu, args.refinements, args.query_frequency,
+    rows = convergence_study(args.shapes, args.nu, args.refinements, args.query_frequencies,
                              use_cache=not args.no_cache)
-    print(f"\nsurface displacement at the free vertices of the frequency-{args.query_frequency} "
-          "BEM mesh; relative L2 change between FEM refinements")
-    print(f"{'shape':7s} {'nu':>5s} {'refine':>6s} {'tets':>8s} {'unknowns':>9s} {'time s':>7s} "
-          f"{'PCG it':>6s} {'vs previous':>12s} {'vs finest':>10s}")
+    qs = args.query_frequencies
+    print("\nRelative L2 change of the surface displacement at the free vertices of the BEM "
+          "meshes of frequency " + ", ".join(map(str, qs)) + " from the previous level "
+          "(and between successive Richardson extrapolations 2 u_k - u_k-1)")
+    head = f"{'shape':7s} {'nu':>5s} {'level':>5s} {'tets':>8s} {'unknowns':>9s} {'time s':>7s}"
+    head += "".join(f" {'chg m=' + str(m):>10s}" for m in qs)
+    head += "".join(f" {'rich m=' + str(m):>10s}" for m in qs)
+    print(head)
     for r in rows:
-        prev = "" if r["change_from_previous"] is None else f"{r['change_from_previous']:.2e}"
-        fin = "" if r["diff_to_finest"] is None else f"{r['diff_to_finest']:.2e}"
-        print(f"{r['shape']:7s} {r['nu']:5.2f} {r['refinement']:6d} {r['n_tets']:8d} "
-              f"{r['n_free']:9d} {r['time_s']:7.1f} {r['iterations']:6d} {prev:>12s} {fin:>10s}")
+        line = (f"{r['shape']:7s} {r['nu']:5.2f} {r['refinement']:5d} {r['n_tets']:8d} "
+                f"{r['n_free']:9d} {r['time_s']:7.1f}")
+        for m in qs:
+            c = r[f"change_{m}"]
+            line += f" {'' if c is None else f'{c:.2e}':>10s}"
+        for m in qs:
+            c = r.get(f"richardson_change_{m}")
+            line += f" {'' if c is None else f'{c:.2e}':>10s}"
+        print(line)
 
 
 if __name__ == "__main__":

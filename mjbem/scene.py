@@ -331,8 +331,8 @@ class ScenePlugin:
         else:
             mujoco.mj_resetDataKeyframe(m, d, int(keyframe))
         for h in self.organs.values():
+            h.coupling.reset(m)
             h.organ.reset()
-            h.coupling.reset()
             self._sync_surface(h, force=True)
         mujoco.mj_forward(m, d)
         for h in self.organs.values():
@@ -516,7 +516,8 @@ def load_scene(path, *, organs: dict | None = None):
             jaws = None
             if ie.jaws is not None:
                 jaws = tuple(int(spec.body(b).id) for b in ie.jaws)
-            instruments.append(Instrument(name=nm, geoms=np.asarray(gids, np.int64), jaws=jaws))
+            instruments.append(Instrument(name=nm, geoms=np.asarray(gids, np.int64), jaws=jaws,
+                                          root=int(spec.body(ie.body).id)))
         coupling = OrganCoupling(organ, model, instruments, pos=pos, rot=R)
         flex = FlexSurface(model, f"mjbem_{e.name}_surface")
         if flex.n != n:

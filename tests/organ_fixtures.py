@@ -6,6 +6,8 @@ compliance (cached on disk after the first build).
 
 from __future__ import annotations
 
+import functools
+
 from types import SimpleNamespace
 
 import mujoco
@@ -32,24 +34,40 @@ def _surfaces(v, f, fixed):
                            render_map=kernel_map(v, fine.vertices), fixed=fixed)
 
 
-def organ_like_organ(young_modulus=100e3, frequency=7, **material):
-    """The 10 cm organ-like body (``shapes.organ_like``) held on the quarter of it at -x."""
+def organ_like_organ(young_modulus=100e3, frequency=7, held="end", **material):
+    """The 10 cm organ-like body (``shapes.organ_like``), held on the quarter of it at -x
+    (``held="end"``: a cantilever) or on its bottom (``held="bottom"``: lying on a support)."""
     v, f = organ_like(frequency)
-    fixed = v[:, 0] < v[:, 0].min() + 0.25 * np.ptp(v[:, 0])
+    if held == "end":
+        fixed = v[:, 0] < v[:, 0].min() + 0.25 * np.ptp(v[:, 0])
+    else:
+        fixed = v[:, 2] < v[:, 2].min() + 0.3 * np.ptp(v[:, 2])
     s = _surfaces(v, f, fixed)
     mat = Material.porcine_liver().replace(young_modulus=young_modulus, **material)
     return Organ(s, mat, fixed=fixed)
 
 
-def plate_organ(young_modulus=100e3, size=(0.10, 0.06, 0.012), subdivisions=3):
-    """A thin plate (10 x 6 x 1.2 cm) held at its -x end: tissue a grasper can close on."""
+@functools.lru_cache(maxsize=2)
+def _plate_mesh(size, n_vertices):
+    from mjbem.surfaces import remesh
+
     box = trimesh.creation.box(extents=size)
     v, f = np.asarray(box.vertices), np.asarray(box.faces)
-    for _ in range(subdivisions):
+    for _ in range(5):
         v, f = trimesh.remesh.subdivide(v, f)
+    return remesh(v, f, n_vertices)
+
+
+def plate_organ(young_modulus=100e3, size=(0.10, 0.06, 0.012), n_vertices=600, mask_scale=None):
+    """A flap (10 x 6 x 1.2 cm, remeshed to 600 vertices) held at its -x fifth: tissue a
+    grasper can close on. No pressure mask by default: the mask spreads a load over the
+    topological neighbourhood, which on a plate this thin wraps around the edge onto the other
+    face and turns a squeeze between the jaws into forces that cancel."""
+    v, f = _plate_mesh(tuple(size), int(n_vertices))
     fixed = v[:, 0] < -0.5 * size[0] + 0.2 * size[0]
     s = _surfaces(v, f, fixed)
-    return Organ(s, Material.porcine_liver().replace(young_modulus=young_modulus), fixed=fixed)
+    return Organ(s, Material.porcine_liver().replace(young_modulus=young_modulus), fixed=fixed,
+                 mask_scale=mask_scale)
 
 
 def top_point(organ, x=0.02):

@@ -3,6 +3,8 @@
 import runpy
 import sys
 
+import numpy as np
+
 import pytest
 
 EXAMPLES = "examples"
@@ -33,3 +35,97 @@ def test_static_demo(capsys):
     # A 1 N press on a 100 kPa, 10 cm body: local stiffness of order 2 a E / (1 - nu^2) with a
     # mask radius a of a few mm, i.e. hundreds to a few thousand N/m.
     assert 100 < summary["stiffness_N_per_m"] < 1e4, summary
+
+
+# --- the environments' examples (issue 5) ------------------------------------------------------
+
+
+def test_scripted_palpation(tmp_path, monkeypatch):
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("matplotlib")
+    module = run_example("scripted_palpation.py", monkeypatch=monkeypatch)
+    written = module["main"](["--quick", "--out", str(tmp_path)])
+    csv_path, png = written
+    rows = csv_path.read_text().splitlines()
+    assert rows[0].startswith("time_s,") and len(rows) > 50
+    forces = [float(r.split(",")[7]) for r in rows[1:]]
+    assert max(forces) > 0.5, "the probe never pressed"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_render_episode(tmp_path, monkeypatch):
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("imageio_ffmpeg")
+    from mjbem.envs.video import gl_available
+
+    ok, why = gl_available()
+    if not ok:
+        pytest.skip(f"no GL backend: {why}")
+    module = run_example("render_episode.py", monkeypatch=monkeypatch)
+    video, strip = module["main"](["--quick", "--out", str(tmp_path)])
+    import imageio.v2 as iio
+
+    frames = [f for f in iio.get_reader(str(video))]
+    assert len(frames) == 21 and frames[0].shape == (240, 480, 3)   # frame + force plot
+    assert strip.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_teleop_headless(monkeypatch):
+    pytest.importorskip("gymnasium")
+    module = run_example("teleop.py", monkeypatch=monkeypatch)
+    result = module["main"](["--quick"])
+    forces = result["forces"]
+    assert forces.shape == (120, 3) and np.abs(forces).max() > 0, "no force fed back"
+
+
+def test_teleop_device_interface():
+    """Pose in, force out: a device's position moves the tip; the organ's force comes back."""
+    pytest.importorskip("gymnasium")
+    import mjbem.envs
+    from mjbem.envs.teleop import DeviceState, Teleoperation
+
+    class Recorder:
+        def __init__(self):
+            self.p, self.forces = np.zeros(3), []
+
+        def read(self):
+            return DeviceState(self.p.copy())
+
+        def feedback(self, force):
+            self.forces.append(force)
+
+    env = mjbem.envs.make("mjbem/Palpation-v0")
+    env.reset(seed=0)
+    device = Recorder()
+    teleop = Teleoperation(env, device, scale=0.5)
+    start = env.unwrapped.instruments[0].position(env.unwrapped.data)
+    teleop.step()                                       # indexes the device: the tip stays
+    assert np.array_equal(env.unwrapped.instruments[0].position(env.unwrapped.data), start)
+    device.p[:] = [0.002, 0.0, 0.0]                     # 2 mm on the device: 1 mm in the world
+    for _ in range(3):
+        teleop.step()
+    moved = env.unwrapped.instruments[0].position(env.unwrapped.data) - start
+    assert np.allclose(moved, [0.001, 0, 0], atol=1e-9), moved
+    assert len(device.forces) == 4
+
+
+def test_train_policy(tmp_path, monkeypatch):
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("torch")
+    module = run_example("train_policy.py", monkeypatch=monkeypatch)
+    summary = module["main"](["--quick", "--out", str(tmp_path)])
+    assert summary["timesteps"] == 256
+    assert (tmp_path / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_main_episode(tmp_path, capsys):
+    """The README's main job: one scripted palpation episode, its video where GL exists."""
+    pytest.importorskip("gymnasium")
+    from mjbem.envs.episode import run_episode
+
+    result = run_episode("mjbem/Palpation-v0", seed=0, video=tmp_path / "episode.mp4")
+    out = capsys.readouterr().out
+    assert "per-step timings" in out and "force" in out
+    assert result["success"] and result["steps"] == 200
+    assert result["video"] is None or result["video"].stat().st_size > 10_000
