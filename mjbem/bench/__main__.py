@@ -7,7 +7,11 @@ import importlib
 import sys
 
 #: Benchmark name -> module in this package with ``add_arguments(parser)`` and ``main(args)``.
-BENCHMARKS = {"bem": "mjbem.bench.bem", "dynamics": "mjbem.bench.dynamics"}
+BENCHMARKS = {
+    "bem": "mjbem.bench.bem",
+    "dynamics": "mjbem.bench.dynamics",
+    "plugin": "mjbem.bench.plugin",
+}
 
 
 def main(argv=None) -> int:
