@@ -1,6 +1,10 @@
 """The main job: ``python -m mjbem``.
 
-Until the MuJoCo scenes exist this is the static demo: an organ-like body (``shapes.organ_like``,
+Runs one scripted palpation episode on the liver scene (``mjbem/Palpation-v0``), prints its force
+trace summary and per-step timings, and writes ``out/episode.mp4`` where a GL backend exists
+(:func:`mjbem.envs.episode.run_episode`).
+
+``python -m mjbem --static`` runs the static BEM demo instead: an organ-like body (``shapes.organ_like``,
 10 cm long, ~1200 vertices) held on the quarter of its length with the smallest x, pressed on
 its top by a 1 N point force spread by the pressure mask. It prints the displacement field's
 summary and the timings of the precompute (or cache load) and of the runtime product.
@@ -74,9 +78,19 @@ def run(frequency: int = 11, out=sys.stdout) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mjbem", description=__doc__.splitlines()[0])
-    parser.add_argument("--frequency", type=int, default=11, help="geodesic frequency (10 m^2 + 2 vertices)")
+    parser.add_argument("--static", action="store_true", help="the static BEM demo, no MuJoCo")
+    parser.add_argument("--frequency", type=int, default=11,
+                        help="static demo: geodesic frequency (10 m^2 + 2 vertices)")
+    parser.add_argument("--env", default="mjbem/Palpation-v0", help="episode: environment id")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--video", default="out/episode.mp4", help="episode: MP4 path ('' for none)")
     args = parser.parse_args(argv)
-    run(args.frequency)
+    if args.static:
+        run(args.frequency)
+        return 0
+    from .envs.episode import run_episode
+
+    run_episode(args.env, seed=args.seed, video=args.video or None)
     return 0
 
 

@@ -11,6 +11,7 @@ BENCHMARKS = {
     "bem": "mjbem.bench.bem",
     "dynamics": "mjbem.bench.dynamics",
     "plugin": "mjbem.bench.plugin",
+    "envs": "mjbem.bench.envs",
 }
 
 
