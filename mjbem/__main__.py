@@ -31,7 +31,7 @@ def run(frequency: int = 11, out=sys.stdout) -> dict:
     """Build (or load) the operator, press the body once, print and return the summary."""
     vertices, faces = shapes.organ_like(frequency)
     x = vertices[:, 0]
-    fixed = x < x.min() + 0.25 * np.ptp(x)
+    fixed = shapes.held_end(vertices)
     start = time.perf_counter()
     compliance = bem.Compliance.build(vertices, faces, fixed, YOUNG_MODULUS, POISSON_RATIO)
     build_s = time.perf_counter() - start

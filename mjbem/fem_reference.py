@@ -232,8 +232,7 @@ class ClampPatchProblem:
             return vertices / (0.5 * self.size)
         from mjbem import shapes
 
-        relaxed = getattr(shapes, "_relaxed_parameters", None)  # organ_like's parameters
-        unit = np.array(relaxed(int(frequency))[0] if relaxed else geodesic_sphere(frequency)[0])
+        unit = shapes.organ_like_parameters(frequency)
         if not np.allclose(self.surface_map(unit), vertices, rtol=0, atol=1e-12 * self.size):
             raise RuntimeError("cannot recover the parameters of organ_like's vertices")
         return unit

@@ -11,7 +11,8 @@ from functools import lru_cache
 import numpy as np
 from scipy import sparse
 
-__all__ = ["geodesic_sphere", "organ_like", "organ_like_normals", "organ_map", "frequency_for_vertices"]
+__all__ = ["geodesic_sphere", "organ_like", "organ_like_normals", "organ_like_parameters", "organ_map",
+           "held_end", "frequency_for_vertices"]
 
 _PHI = (1.0 + 5.0**0.5) / 2.0
 _ICO_VERTICES = np.array(
@@ -111,6 +112,29 @@ def organ_like(frequency: int, size: float = 0.1) -> tuple[np.ndarray, np.ndarra
     """
     unit, faces = _relaxed_parameters(int(frequency))
     return organ_map(unit, size), faces.copy()
+
+
+def organ_like_parameters(frequency: int) -> np.ndarray:
+    """Unit-sphere points whose images under :func:`organ_map` are :func:`organ_like`'s vertices.
+
+    Returns
+    -------
+    (10 m^2 + 2, 3) float
+        A copy (the cached array is read-only).
+    """
+    return _relaxed_parameters(int(frequency))[0].copy()
+
+
+def held_end(vertices: np.ndarray, fraction: float = 0.25) -> np.ndarray:
+    """The vertices on the ``fraction`` of the body's x extent with the smallest x: the held
+    region of the test and demo bodies.
+
+    Returns
+    -------
+    (n,) bool
+    """
+    x = np.asarray(vertices)[:, 0]
+    return x < x.min() + fraction * np.ptp(x)
 
 
 def organ_like_normals(frequency: int, size: float = 0.1) -> np.ndarray:

@@ -28,9 +28,7 @@ def body(shape, frequency):
         vertices, faces = shapes.geodesic_sphere(frequency, radius=0.05)
     else:
         vertices, faces = shapes.organ_like(frequency, size=0.1)
-    x = vertices[:, 0]
-    fixed = x < x.min() + 0.25 * np.ptp(x)
-    return vertices, faces, fixed
+    return vertices, faces, shapes.held_end(vertices)
 
 
 def relative_error(u, u_exact, rows):

@@ -40,8 +40,7 @@ def add_arguments(parser) -> None:
 
 def body(frequency):
     vertices, faces = shapes.organ_like(frequency)
-    x = vertices[:, 0]
-    return vertices, faces, x < x.min() + 0.25 * np.ptp(x)
+    return vertices, faces, shapes.held_end(vertices)
 
 
 def product_times(compliance, rng):
