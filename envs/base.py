@@ -60,6 +60,8 @@ gym = require("gymnasium", "gym")
 spaces = gym.spaces
 
 __all__ = [
+    "SafetyReward",
+    "reward_weights",
     "OrganEnv",
     "OrganEnvOptions",
     "MaterialRanges",
@@ -283,6 +285,35 @@ class JawInstrument:
 
     def observation_sizes(self):
         return [(f"{self.name}_gap", 1, "m", "gap"), (f"{self.name}_gap_vel", 1, "m/s", "vel")]
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyReward:
+    """Reward weights every task shares (dimensionless per step); each task's weights extend it.
+
+    Attributes
+    ----------
+    safety : float
+        Per unit relative force above the safe limit, ``(F - F_safe) / F_safe``.
+    action : float
+        Per unit mean squared action (smoothness).
+    terminal : float
+        Penalty when the force limit is exceeded (the episode ends).
+    """
+
+    safety: float = 2.0
+    action: float = 0.05
+    terminal: float = 20.0
+
+
+def reward_weights(reward, kind):
+    """The reward weights an environment was given: ``kind()`` for None, else ``reward``
+    checked to be a ``kind`` (``ValueError`` otherwise)."""
+    if reward is None:
+        return kind()
+    if not isinstance(reward, kind):
+        raise ValueError(f"reward must be a {kind.__name__}, got {reward!r}")
+    return reward
 
 
 def _positive(name, value) -> float:

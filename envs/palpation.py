@@ -33,7 +33,8 @@ import dataclasses
 
 import numpy as np
 
-from .base import OrganEnv, OrganEnvOptions, VelocityInstrument, _pair, _positive
+from .base import (OrganEnv, OrganEnvOptions, SafetyReward, VelocityInstrument, _pair, _positive,
+                   reward_weights)
 
 try:  # Python 3.11: typing.Unpack
     from typing import Unpack
@@ -51,7 +52,7 @@ MAX_REWARDED_DISTANCE = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
-class PalpationReward:
+class PalpationReward(SafetyReward):
     """Weights of the palpation reward terms (each term is dimensionless per step).
 
     Attributes
@@ -60,22 +61,13 @@ class PalpationReward:
         Closeness to the target, ``1 - min(e, 5 cm) / 5 cm``.
     force : float
         Force accuracy, ``max(0, 1 - |F - F*| / F*)``.
-    safety : float
-        Per unit relative force above the safe limit ``(F - F_safe) / F_safe``.
-    action : float
-        Per unit mean squared action (smoothness).
     hold : float
         Bonus per step held within tolerance.
-    terminal : float
-        Penalty when the force limit is exceeded (the episode ends).
     """
 
     distance: float = 1.0
     force: float = 1.0
-    safety: float = 2.0
-    action: float = 0.05
     hold: float = 1.0
-    terminal: float = 20.0
 
 
 def contact_targets(env, min_normal_z: float, min_fixed_distance: float):
@@ -165,9 +157,7 @@ class PalpationEnv(OrganEnv):
         self.force_tolerance = _positive("force_tolerance", force_tolerance)
         self.position_tolerance = _positive("position_tolerance", position_tolerance)
         self.hold_time = _positive("hold_time", hold_time)
-        if reward is not None and not isinstance(reward, PalpationReward):
-            raise ValueError(f"reward must be a PalpationReward, got {reward!r}")
-        self.weights = reward or PalpationReward()
+        self.weights = reward_weights(reward, PalpationReward)
         self._targets = contact_targets(self, 0.8, _positive("min_fixed_distance", min_fixed_distance))
 
     def _make_instruments(self):

@@ -41,7 +41,8 @@ import dataclasses
 
 import numpy as np
 
-from .base import JawInstrument, OrganEnv, OrganEnvOptions, VelocityInstrument, _positive
+from .base import (JawInstrument, OrganEnv, OrganEnvOptions, SafetyReward, VelocityInstrument,
+                   _positive, reward_weights)
 from .geometry import segment_blocked
 from .palpation import MAX_REWARDED_DISTANCE, REWARD_LENGTH
 
@@ -73,7 +74,7 @@ MIN_LIFT, MAX_LIFT = 0.001, 0.003
 
 
 @dataclasses.dataclass(frozen=True)
-class RetractionReward:
+class RetractionReward(SafetyReward):
     """Weights of the retraction reward terms (dimensionless per step).
 
     Attributes
@@ -84,12 +85,6 @@ class RetractionReward:
         Per cm of lift while grasping.
     visible : float
         Per step with the target visible.
-    safety : float
-        Per unit relative force above the safe limit.
-    action : float
-        Per unit mean squared action.
-    terminal : float
-        Penalty for a tearing force (the episode ends).
     success : float
         Bonus when the target has stayed visible (the episode ends).
     """
@@ -97,9 +92,6 @@ class RetractionReward:
     approach: float = 1.0
     lift: float = 1.0
     visible: float = 2.0
-    safety: float = 2.0
-    action: float = 0.05
-    terminal: float = 20.0
     success: float = 20.0
 
 
@@ -148,9 +140,7 @@ class RetractionEnv(OrganEnv):
                 or visible_steps < 1:
             raise ValueError(f"visible_steps must be a positive integer, got {visible_steps!r}")
         self.visible_steps = int(visible_steps)
-        if reward is not None and not isinstance(reward, RetractionReward):
-            raise ValueError(f"reward must be a RetractionReward, got {reward!r}")
-        self.weights = reward or RetractionReward()
+        self.weights = reward_weights(reward, RetractionReward)
         liver_v, liver_f = self.organ_surface("liver")
         self._liver_faces = liver_f
         self._liver_rest = liver_v.copy()

@@ -33,7 +33,8 @@ import dataclasses
 
 import numpy as np
 
-from .base import OrganEnv, OrganEnvOptions, VelocityInstrument, _pair, _positive
+from .base import (OrganEnv, OrganEnvOptions, SafetyReward, VelocityInstrument, _pair, _positive,
+                   reward_weights)
 from .geometry import drop_onto_surface, polyline_closest
 from .palpation import (MAX_REWARDED_DISTANCE, PROBE_RADIUS, REWARD_LENGTH, contact_targets,
                         workspace_around)
@@ -52,7 +53,7 @@ PATH_ATTEMPTS = 200
 
 
 @dataclasses.dataclass(frozen=True)
-class TraceForceReward:
+class TraceForceReward(SafetyReward):
     """Weights of the trace reward terms (dimensionless per step).
 
     Attributes
@@ -63,20 +64,11 @@ class TraceForceReward:
         Force accuracy ``max(0, 1 - |F - F*| / F*)`` (after reaching the path).
     progress : float
         Per cm of new progress made at the right force.
-    safety : float
-        Per unit relative force above the safe limit.
-    action : float
-        Per unit mean squared action.
-    terminal : float
-        Penalty when the force limit is exceeded.
     """
 
     tracking: float = 1.0
     force: float = 1.0
     progress: float = 5.0
-    safety: float = 2.0
-    action: float = 0.05
-    terminal: float = 20.0
 
 
 class TraceForceEnv(OrganEnv):
@@ -128,9 +120,7 @@ class TraceForceEnv(OrganEnv):
             raise ValueError("need max(target_force) < safe_force <= max_force")
         self.force_tolerance = _positive("force_tolerance", force_tolerance)
         self.look_ahead = _positive("look_ahead", look_ahead)
-        if reward is not None and not isinstance(reward, TraceForceReward):
-            raise ValueError(f"reward must be a TraceForceReward, got {reward!r}")
-        self.weights = reward or TraceForceReward()
+        self.weights = reward_weights(reward, TraceForceReward)
         idx, pts, nrm = contact_targets(self, 0.7, 0.015)
         self._allowed = set(idx.tolist())
         self._starts = (idx, pts)

@@ -426,6 +426,16 @@ class Compliance:
         #: Key of the operator in the on-disk cache (None when built without it).
         self.cache_key = None
 
+    @property
+    def unit_operator(self) -> np.ndarray:
+        """The stored operator for ``E = 1 Pa``, transposed: ``(3 n_free, 3 n_free)`` float32.
+
+        Row ``3 k + a`` holds the displacements (m per N, in the order of :attr:`free`) caused by
+        a unit force along axis ``a`` on free vertex ``free[k]``; divide by ``E`` for this
+        material. Read-only view of the (possibly memory-mapped) array; do not modify.
+        """
+        return self._unit
+
     # -- construction ------------------------------------------------------------------------
 
     @classmethod

@@ -23,7 +23,10 @@ MuJoCo only the result:
 - a point near an instrument geom gets a direction ``m`` towards it: minus the geom's outward
   normal at the point closest to the point's target, at the geom's *last* pose, frozen while the
   point stays in contact (the problem is then linear while a press is held, and a geom that
-  crossed the point in one step still pushes it the way it came: no tunnelling at 1 m/s);
+  crossed the point in one step still pushes it the way it came: no tunnelling at 1 m/s); the
+  frozen direction holds for the geoms of that body only: another body (the other jaw of a
+  grasper) meets the point as a new point, along its own normal (along the first jaw's line
+  the second may lie beyond the point and ask for a push through it);
 - along the line ``rest + s m`` the geom occupies ``[lo, hi]``: the point's displacement along
   ``-m`` must reach ``-lo`` (small-deformation contact, linear in the displacements), with a
   force ``lambda >= 0`` along ``-m`` (frictionless, never adhesive);
@@ -32,9 +35,15 @@ MuJoCo only the result:
   the touched points solve a small complementarity problem ``A z >= rhs, z >= 0`` with
   ``A_ij = e_i^T C[p_i, p_j] e_j``, by an active set (projected Gauss-Seidel when nearly
   dependent points make the pivots cycle), :func:`solve_contacts`;
-- grasping: when both jaws of a grasper press tissue, the coarse vertices under them are held
-  rigidly in the grasper's frame (bilateral rows of the same solve) and the jaws stop where they
-  took the tissue; opening the jaws lets go, and the organ recovers with its viscosity;
+- grasping: when both jaws of a grasper press tissue (and its jaw servo is not commanded
+  open), the coarse vertices under the jaws' loaded points are held rigidly in the grasper's
+  frame (bilateral rows of the same solve), where the contacts left them: with the same other
+  loads that reproduces the contact forces that put them there (the BEM is linear and the
+  jaws' load lies on the held vertices), so the capture itself makes no force jump. The jaws
+  stop where they took the tissue: the joint range is narrowed and, for position servos, so
+  is the control range (a joint limit alone is soft, and a servo squeezing into it lets the
+  jaw creep past the stop into the tissue it holds). Commanding the servo open of the stop,
+  or opening the jaws 1 mm, lets go at once, and the organ recovers with its viscosity;
 - the forces are the BEM's own answer for the indentation, with no contact softness in series:
   a mocap instrument pressed to a depth feels the BEM force at any timestep and modulus, and
   nothing oscillates (nothing feeds back through the spring layer). The particles follow the
@@ -51,6 +60,15 @@ pushed many radii deep can slip off a point's line (tissue then closes over it, 
 Instruments touching the organ from inside it (started inside, teleported in) are reported in
 :attr:`OrganCoupling.inside` and exert no force until they are out.
 
+Cost: the per-step path is a handful of compiled calls (``_compiled_geometry()``: ``detect``,
+``assemble``, ``capacitance``, ``contacts``, ``loads``; the organ's ``set_load`` and compiled
+target update) with no per-step NumPy bookkeeping on small arrays; the capacitance matrix is
+reused while the constraint set (points and directions) is unchanged (a held press), and a
+geom known to be farther from the organ than it has moved since skips the broadphase. The
+broadphase looks vertices up in a grid of their rest positions grown by the largest target
+displacement. ``python -m mjbem.bench plugin`` measures it (the paper's Table 2 rows are
+:attr:`OrganCoupling.timings`).
+
 Data flow of :meth:`OrganCoupling.step` (top to bottom, once per MuJoCo step)::
 
     instrument geoms at their current pose (organ frame)        data.geom_xpos / geom_xmat
@@ -65,6 +83,8 @@ Data flow of :meth:`OrganCoupling.step` (top to bottom, once per MuJoCo step)::
 from __future__ import annotations
 
 import dataclasses
+import time
+from types import SimpleNamespace
 
 import numpy as np
 import scipy.sparse as sp
@@ -92,6 +112,11 @@ __all__ = [
 #: candidate whose instrument surface lies less than this above it enters the complementarity
 #: problem (it may be pulled into contact by its neighbours' indentation).
 CONTACT_MARGIN = 2.0e-3
+#: A geom whose broadphase found no target within its slack skips the broadphase while the
+#: targets are unchanged and it has moved less than the remaining gap (looked for up to this
+#: far beyond the slack, m): an organ at rest beside instruments at rest, or moving slowly
+#: away from it, costs almost nothing.
+CLEAR_MARGIN = 5.0e-3
 #: A geom that was not touching the organ and is suddenly deeper than the distance it moved
 #: since the last step plus this (m) started inside the organ (or was teleported): it is
 #: reported and exerts no force until it is out again.
@@ -114,12 +139,17 @@ REGULARIZATION = 1.0e-9
 HELD_COMPLIANCE_FRACTION = 1.0e-6
 #: A grasp is released when the jaws open this much (m) beyond their distance at capture.
 GRASP_RELEASE_OPENING = 1.0e-3
+#: ... or when the moving jaw's position servo is commanded this far (m or rad of its joint)
+#: open of the stop set at capture: the drive no longer squeezes, the grip is gone.
+GRASP_RELEASE_COMMAND = 2.0e-4
 
 #: MuJoCo geom types an instrument's contact geometry may use (mjtGeom values).
 SUPPORTED_GEOMS = {2: "sphere", 3: "capsule", 4: "ellipsoid", 5: "cylinder", 6: "box"}
 
 _NAN = np.nan
 _EMPTY_INT = np.zeros(0, np.int64)
+_EMPTY_K = np.zeros((0, 0))
+_EMPTY_K.flags.writeable = False
 
 
 # --------------------------------------------------------------------------------------------
@@ -430,104 +460,675 @@ def _compiled_geometry():
                                                       points[i, 1], points[i, 2])
 
     @njit(cache=True)
-    def candidates(kind, size, half, pos, R, has_prev, ppos, pR, slack, first_contact,
-                   coarse, vp_indptr, vp_indices, tcorners, tweights, rest, normals,
-                   dirs, dir_geom, frozen, mark, stamp):
-        """One geom's candidate points: broadphase on the coarse targets (the geom's oriented
-        box grown by ``slack``), the points on those vertices' faces plus ``frozen``, their
-        targets, directions towards the geom (kept ones, else minus the geom's outward normal
-        at its last pose, else now, else the rest normal; a new point whose direction is
-        against its rest normal is dropped unless this is the geom's first contact), and the
-        interval of their lines ``rest + s m`` in the geom."""
-        n = coarse.shape[0]
-        verts = np.empty(n, np.int64)
-        nv = 0
-        best = np.inf
-        w = np.empty(3)
-        for v in range(n):
-            inbox = True
-            d2 = 0.0
-            for a in range(3):
-                x = 0.0
-                for b in range(3):
-                    x += (coarse[v, b] - pos[b]) * R[b, a]
-                ex = abs(x) - half[a]
-                if ex > slack:
-                    inbox = False
-                    break
-                if ex > 0.0:
-                    d2 += ex * ex
-            if inbox:
-                verts[nv] = v
-                nv += 1
-                if d2 < best:
-                    best = d2
-        if frozen.shape[0] == 0 and (nv == 0 or np.sqrt(best) > slack):
-            return (np.empty(0, np.int64), np.empty(0), np.empty(0), np.empty(0),
-                    np.empty((0, 3)), True)
-        cap = 0
-        for i in range(nv):
-            cap += vp_indptr[verts[i] + 1] - vp_indptr[verts[i]]
-        cap += frozen.shape[0]
-        pts = np.empty(cap, np.int64)
-        npt = 0
-        for i in range(nv):
-            v = verts[i]
-            for q in range(vp_indptr[v], vp_indptr[v + 1]):
-                j = vp_indices[q]
-                if mark[j] != stamp:
-                    mark[j] = stamp
-                    pts[npt] = j
-                    npt += 1
-        for i in range(frozen.shape[0]):
-            j = frozen[i]
-            if mark[j] != stamp:
-                mark[j] = stamp
-                pts[npt] = j
-                npt += 1
-        out_p = np.empty(npt, np.int64)
-        out_lo = np.empty(npt)
-        out_hi = np.empty(npt)
-        out_un = np.empty(npt)
-        out_m = np.empty((npt, 3))
-        c = 0
-        for i in range(npt):
-            j = pts[i]
-            t0 = t1 = t2 = 0.0
-            for q in range(3):
-                wq = tweights[j, q]
-                if wq != 0.0:
-                    v = tcorners[j, q]
-                    t0 += wq * coarse[v, 0]
-                    t1 += wq * coarse[v, 1]
-                    t2 += wq * coarse[v, 2]
-            if dir_geom[j] >= 0:
-                m0, m1, m2 = dirs[j, 0], dirs[j, 1], dirs[j, 2]
-            else:
-                d0 = np.nan
-                if has_prev:
-                    d0, d1, d2 = normal1(kind, size, ppos, pR, t0, t1, t2)
-                if d0 != d0:
-                    d0, d1, d2 = normal1(kind, size, pos, R, t0, t1, t2)
-                if d0 == d0:
-                    m0, m1, m2 = -d0, -d1, -d2
-                else:
-                    m0, m1, m2 = normals[j, 0], normals[j, 1], normals[j, 2]
-                if not first_contact:
-                    if m0 * normals[j, 0] + m1 * normals[j, 1] + m2 * normals[j, 2] <= 0.0:
-                        continue
-            lo, hi = interval1(kind, size, pos, R, rest[j, 0], rest[j, 1], rest[j, 2], m0, m1, m2)
-            if lo != lo:
-                continue
-            out_p[c] = j
-            out_lo[c] = lo
-            out_hi[c] = hi
-            out_un[c] = (t0 - rest[j, 0]) * m0 + (t1 - rest[j, 1]) * m1 + (t2 - rest[j, 2]) * m2
-            out_m[c, 0], out_m[c, 1], out_m[c, 2] = m0, m1, m2
-            c += 1
-        return out_p[:c], out_lo[:c], out_hi[:c], out_un[:c], out_m[:c], False
+    def winding(vertices, faces, q0, q1, q2):
+        """Winding number of a closed triangle mesh around q (1 inside, 0 outside)."""
+        total = 0.0
+        for f in range(faces.shape[0]):
+            i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
+            a0, a1, a2 = vertices[i, 0] - q0, vertices[i, 1] - q1, vertices[i, 2] - q2
+            b0, b1, b2 = vertices[j, 0] - q0, vertices[j, 1] - q1, vertices[j, 2] - q2
+            c0, c1, c2 = vertices[k, 0] - q0, vertices[k, 1] - q1, vertices[k, 2] - q2
+            la = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+            lb = np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+            lc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+            num = a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2) + a2 * (b0 * c1 - b1 * c0)
+            den = (la * lb * lc + (a0 * b0 + a1 * b1 + a2 * b2) * lc
+                   + (b0 * c0 + b1 * c1 + b2 * c2) * la + (c0 * a0 + c1 * a1 + c2 * a2) * lb)
+            total += np.arctan2(num, den)
+        return total / (2.0 * np.pi)
 
-    _GEOMETRY = (interval, normal, candidates)
+    @njit(cache=True)
+    def detect(geoms, kinds, sizes, halves, xpos, xmat, opos, orot, has_prev, prev_pos, prev_mat,
+               coarse, recompute, bounds, coarse_rest, grid_lo, grid_h, grid_dims, grid_start,
+               grid_verts,
+               vp_indptr, vp_indices, tcorners, tweights, rest, normals, held,
+               dirs, dir_geom, warm, touching, inside_geom, edge_max, margin, onset_tol,
+               rest_v, rest_f, mark, slot, stamp, vbuf, pbuf, b_p, b_lo, b_un, b_m, b_g,
+               gpos, gmat, clear, clear_pose, clear_margin, slot_body):
+        """Contact detection for all instrument geoms at once (one compiled call per step).
+
+        Per geom: its pose in the organ frame (written to ``gpos``, ``gmat``), a world-box test
+        against the coarse targets, the broadphase on the coarse targets (the geom's oriented box
+        grown by the slack), the points on those vertices' faces plus those it holds, their
+        directions (kept ones, else minus the geom's outward normal at its last pose, else now,
+        else the rest normal; a new point whose direction is against its rest normal is dropped
+        unless this is the geom's first contact), the interval of their lines ``rest + s m`` in
+        the geom, the margin and held-region filters, and the onset test (a geom that starts
+        touching from inside the organ is flagged in ``inside_geom``). Then the points of all
+        geoms, each with its deepest geom, sorted by point.
+
+        Returns cand (c,) int, req (c,), cgeom (c,) int, un (c,), m (c, 3), held_contacts int.
+        """
+        ng = geoms.shape[0]
+        n = coarse.shape[0]
+        moved = np.zeros(ng)
+        for k in range(ng):
+            g = geoms[k]
+            for a in range(3):
+                s = 0.0
+                for b in range(3):
+                    s += (xpos[g, b] - opos[b]) * orot[b, a]
+                gpos[k, a] = s
+            for i in range(3):
+                for j in range(3):
+                    s = 0.0
+                    for b in range(3):
+                        s += orot[b, i] * xmat[g, 3 * b + j]
+                    gmat[k, i, j] = s
+            if has_prev:
+                d = 0.0
+                for a in range(3):
+                    d += (gpos[k, a] - prev_pos[k, a]) ** 2
+                moved[k] = np.sqrt(d)
+        # the targets' box, and how far any target is from its rest point (max norm): the
+        # broadphase looks the vertices up in a grid of their rest points
+        # (kept in ``bounds`` = [lo, hi, umax] while the targets are unchanged)
+        if recompute:
+            for a in range(3):
+                bounds[a] = np.inf
+                bounds[3 + a] = -np.inf
+            umax = 0.0
+            for v in range(n):
+                for a in range(3):
+                    x = coarse[v, a]
+                    if x < bounds[a]:
+                        bounds[a] = x
+                    if x > bounds[3 + a]:
+                        bounds[3 + a] = x
+                    d = abs(x - coarse_rest[v, a])
+                    if d > umax:
+                        umax = d
+            bounds[6] = umax
+        blo = bounds[0:3]
+        bhi = bounds[3:6]
+        umax = bounds[6]
+        near = np.zeros(ng, np.bool_)
+        for k in range(ng):
+            slack = margin + moved[k] + edge_max
+            ok = True
+            for a in range(3):
+                ext = 0.0
+                for b in range(3):
+                    ext += abs(gmat[k, a, b]) * halves[k, b]
+                if gpos[k, a] + ext + slack < blo[a] or gpos[k, a] - ext - slack > bhi[a]:
+                    ok = False
+            near[k] = ok
+        for i in range(warm.shape[0]):
+            near[dir_geom[warm[i]]] = True
+
+        count = 0
+        held_contacts = 0
+        for k in range(ng):
+            if not near[k]:
+                touching[k] = False
+                inside_geom[k] = False
+                continue
+            kind = kinds[k]
+            size = sizes[k]
+            pos = gpos[k]
+            R = gmat[k]
+            slack = margin + moved[k] + edge_max
+            nf = 0
+            for i in range(warm.shape[0]):
+                if dir_geom[warm[i]] == k:
+                    nf += 1
+            # clear: at its last broadphase every target was E = clear_pose[k, 12] or more
+            # outside the geom's box (along one of its axes), E beyond the slack then; the
+            # targets have not changed since, and no point of the box grown by the slack has
+            # moved by more than what is left (a point l of the box moves by at most
+            # |dc| + |dR| |l|): no target is within the slack now, nothing to look for
+            if clear[k] and not recompute and nf == 0:
+                dc = 0.0
+                dr = 0.0
+                for a in range(3):
+                    dc += (pos[a] - clear_pose[k, a]) ** 2
+                    for b in range(3):
+                        dr += (R[a, b] - clear_pose[k, 3 + 3 * a + b]) ** 2
+                E = clear_pose[k, 12]
+                rho = 0.0
+                for a in range(3):
+                    rho += (halves[k, a] + E) ** 2
+                if np.sqrt(dc) + np.sqrt(dr) * np.sqrt(rho) + slack < E:
+                    touching[k] = False
+                    inside_geom[k] = False
+                    continue
+            clear[k] = False
+            outer = slack + clear_margin
+            emin = outer
+            nv = 0
+            best = np.inf
+            # grid cells that the geom's box (organ-aligned, grown by the slack, the clear margin
+            # and the largest displacement) overlaps, then the exact oriented-box test on the
+            # targets
+            lo_c = np.empty(3, np.int64)
+            hi_c = np.empty(3, np.int64)
+            for a in range(3):
+                ext = outer + umax
+                for b in range(3):
+                    ext += abs(R[a, b]) * halves[k, b]
+                lo_c[a] = max(int(np.floor((pos[a] - ext - grid_lo[a]) / grid_h)), 0)
+                hi_c[a] = min(int(np.floor((pos[a] + ext - grid_lo[a]) / grid_h)), grid_dims[a] - 1)
+            for cx in range(lo_c[0], hi_c[0] + 1):
+              for cy in range(lo_c[1], hi_c[1] + 1):
+                for cz in range(lo_c[2], hi_c[2] + 1):
+                  cell = (cx * grid_dims[1] + cy) * grid_dims[2] + cz
+                  for gi in range(grid_start[cell], grid_start[cell + 1]):
+                    v = grid_verts[gi]
+                    inbox = True
+                    within = True
+                    d2 = 0.0
+                    exmax = -np.inf
+                    for a in range(3):
+                        x = 0.0
+                        for b in range(3):
+                            x += (coarse[v, b] - pos[b]) * R[b, a]
+                        ex = abs(x) - halves[k, a]
+                        if ex > outer:
+                            within = False
+                            inbox = False
+                            break
+                        if ex > slack:
+                            inbox = False
+                        if ex > exmax:
+                            exmax = ex
+                        if ex > 0.0:
+                            d2 += ex * ex
+                    if within and exmax < emin:
+                        emin = exmax
+                    if inbox:
+                        vbuf[nv] = v
+                        nv += 1
+                        if d2 < best:
+                            best = d2
+            if nf == 0 and emin > slack:
+                clear[k] = True
+                for a in range(3):
+                    clear_pose[k, a] = pos[a]
+                    for b in range(3):
+                        clear_pose[k, 3 + 3 * a + b] = R[a, b]
+                clear_pose[k, 12] = emin
+            vbuf[:nv] = np.sort(vbuf[:nv])      # vertex order, as a plain scan would give
+            if nf == 0 and (nv == 0 or np.sqrt(best) > slack):
+                touching[k] = False
+                inside_geom[k] = False
+                continue
+            stamp[0] += 1
+            st = stamp[0]
+            npt = 0
+            for i in range(nv):
+                v = vbuf[i]
+                for q in range(vp_indptr[v], vp_indptr[v + 1]):
+                    j = vp_indices[q]
+                    if mark[j] != st:
+                        mark[j] = st
+                        pbuf[npt] = j
+                        npt += 1
+            for i in range(warm.shape[0]):
+                j = warm[i]
+                if dir_geom[j] == k and mark[j] != st:
+                    mark[j] = st
+                    pbuf[npt] = j
+                    npt += 1
+            first_contact = not touching[k]
+            c0 = count
+            any_pen = False
+            any_was = False
+            jmax = -1
+            pmax = -np.inf
+            # a point not in contact is kept only when the geom is less than the margin along
+            # its line beyond its current displacement: lo - un < margin, with lo at least the
+            # rest point's distance to the geom's box and un at most sqrt(3) umax. Points
+            # farther than that need no normal and no interval.
+            reach = margin + np.sqrt(3.0) * umax + 1e-9
+            for i in range(npt):
+                j = pbuf[i]
+                # a point keeps its direction for the geoms of the body it is in contact with
+                # (a probe's tip and shaft): against another body (the other jaw) it is a new
+                # point, with that geom's normal. Along the kept line the other body may lie
+                # on the far side of the point, and its interval would ask for a push right
+                # through it (measured: 14 mm through the far jaw, 14 N on a 2 N grasp).
+                was = dir_geom[j] >= 0 and slot_body[dir_geom[j]] == slot_body[k]
+                if not was:
+                    dd = 0.0
+                    for a in range(3):
+                        x = 0.0
+                        for b in range(3):
+                            x += (rest[j, b] - pos[b]) * R[b, a]
+                        ex = abs(x) - halves[k, a]
+                        if ex > 0.0:
+                            dd += ex * ex
+                    if dd >= reach * reach:
+                        continue
+                t0 = t1 = t2 = 0.0
+                for q in range(3):
+                    wq = tweights[j, q]
+                    if wq != 0.0:
+                        v = tcorners[j, q]
+                        t0 += wq * coarse[v, 0]
+                        t1 += wq * coarse[v, 1]
+                        t2 += wq * coarse[v, 2]
+                if was:
+                    m0, m1, m2 = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+                else:
+                    d0 = np.nan
+                    d1 = d2_ = 0.0
+                    if has_prev:
+                        d0, d1, d2_ = normal1(kind, size, prev_pos[k], prev_mat[k], t0, t1, t2)
+                    if d0 != d0:
+                        d0, d1, d2_ = normal1(kind, size, pos, R, t0, t1, t2)
+                    if d0 == d0:
+                        m0, m1, m2 = -d0, -d1, -d2_
+                    else:
+                        m0, m1, m2 = normals[j, 0], normals[j, 1], normals[j, 2]
+                    if not first_contact:
+                        if m0 * normals[j, 0] + m1 * normals[j, 1] + m2 * normals[j, 2] <= 0.0:
+                            continue
+                lo, hi = interval1(kind, size, pos, R, rest[j, 0], rest[j, 1], rest[j, 2],
+                                   m0, m1, m2)
+                if lo != lo:
+                    continue
+                un = (t0 - rest[j, 0]) * m0 + (t1 - rest[j, 1]) * m1 + (t2 - rest[j, 2]) * m2
+                if not (lo - un < margin or was):
+                    continue
+                if held[j]:
+                    if lo < un:
+                        held_contacts += 1
+                    continue
+                b_p[count] = j
+                b_lo[count] = lo
+                b_un[count] = un
+                b_m[count, 0], b_m[count, 1], b_m[count, 2] = m0, m1, m2
+                b_g[count] = k
+                pen = un - lo
+                if pen > 0.0:
+                    any_pen = True
+                if was:
+                    any_was = True
+                if pen > pmax:
+                    pmax = pen
+                    jmax = count
+                count += 1
+            # in contact: penetrating, or holding points from the last step (a resolved contact
+            # has pen = 0 to rounding, which must not look like a new onset every step)
+            now = any_pen or (touching[k] and any_was)
+            if now and not touching[k]:
+                j = b_p[jmax]
+                m0, m1, m2 = b_m[jmax, 0], b_m[jmax, 1], b_m[jmax, 2]
+                if m0 * normals[j, 0] + m1 * normals[j, 1] + m2 * normals[j, 2] < 0.0:
+                    inside_geom[k] = True          # it touches the surface from the inner side
+                elif pmax <= onset_tol:
+                    inside_geom[k] = False
+                else:
+                    lo = b_lo[jmax]
+                    q0, q1, q2 = rest[j, 0] + lo * m0, rest[j, 1] + lo * m1, rest[j, 2] + lo * m2
+                    if has_prev:
+                        plo, phi = interval1(kind, size, prev_pos[k], prev_mat[k], rest[j, 0],
+                                             rest[j, 1], rest[j, 2], m0, m1, m2)
+                        if plo == plo:
+                            q0, q1, q2 = (rest[j, 0] + plo * m0, rest[j, 1] + plo * m1,
+                                          rest[j, 2] + plo * m2)
+                        else:
+                            q0, q1, q2 = prev_pos[k, 0], prev_pos[k, 1], prev_pos[k, 2]
+                    inside_geom[k] = winding(rest_v, rest_f, q0, q1, q2) > 0.5
+            if not now:
+                inside_geom[k] = False
+            touching[k] = now
+            if inside_geom[k]:
+                count = c0
+
+        # all geoms' points, sorted, each with its deepest geom (first geom on ties)
+        stamp[0] += 1
+        st = stamp[0]
+        nout = 0
+        for i in range(count):
+            j = b_p[i]
+            if mark[j] != st:
+                mark[j] = st
+                slot[j] = i
+                pbuf[nout] = j
+                nout += 1
+            elif b_lo[i] < b_lo[slot[j]]:
+                slot[j] = i
+        cand = np.sort(pbuf[:nout])
+        req = np.empty(nout)
+        cgeom = np.empty(nout, np.int64)
+        un = np.empty(nout)
+        m = np.empty((nout, 3))
+        for r in range(nout):
+            i = slot[cand[r]]
+            req[r] = -b_lo[i]
+            cgeom[r] = b_g[i]
+            un[r] = b_un[i]
+            m[r, 0], m[r, 1], m[r, 2] = b_m[i, 0], b_m[i, 1], b_m[i, 2]
+        return cand, req, cgeom, un, m, held_contacts
+
+    @njit(cache=True)
+    def capacitance(unit, position, corners, weights, points, dirs, inv_E, vmark, vslot, stamp):
+        """``A = Y X Y^T``: ``X`` the compliance between the constraints' face corners
+        (gathered from the float32 unit operator, ``unit[force dof, displacement dof]``), ``Y``
+        the map of each constraint onto its corners (barycentric weight times direction)."""
+        c = points.shape[0]
+        stamp[0] += 1
+        st = stamp[0]
+        verts = np.empty(3 * c, np.int64)
+        ycol = np.empty((c, 3), np.int64)
+        nv = 0
+        for i in range(c):
+            p = points[i]
+            for q in range(3):
+                if weights[p, q] == 0.0:
+                    ycol[i, q] = -1
+                    continue
+                v = corners[p, q]
+                if vmark[v] != st:
+                    vmark[v] = st
+                    vslot[v] = nv
+                    verts[nv] = v
+                    nv += 1
+                ycol[i, q] = vslot[v]
+        d = 3 * nv
+        X = np.empty((d, d))
+        for b in range(nv):
+            pb = 3 * position[verts[b]]
+            for be in range(3):
+                for a in range(nv):
+                    pa = 3 * position[verts[a]]
+                    for al in range(3):
+                        X[3 * a + al, 3 * b + be] = unit[pb + be, pa + al] * inv_E
+        T = np.zeros((d, c))
+        for j in range(c):
+            p = points[j]
+            for q in range(3):
+                s = ycol[j, q]
+                if s < 0:
+                    continue
+                w = weights[p, q]
+                for be in range(3):
+                    val = w * dirs[j, be]
+                    if val == 0.0:
+                        continue
+                    col = 3 * s + be
+                    for r in range(d):
+                        T[r, j] += X[r, col] * val
+        A = np.zeros((c, c))
+        for i in range(c):
+            p = points[i]
+            for q in range(3):
+                s = ycol[i, q]
+                if s < 0:
+                    continue
+                w = weights[p, q]
+                for al in range(3):
+                    val = w * dirs[i, al]
+                    if val == 0.0:
+                        continue
+                    r = 3 * s + al
+                    for j in range(c):
+                        A[i, j] += val * T[r, j]
+        return A
+
+    @njit(cache=True)
+    def solve_small(A, b, rtol):
+        """``A^-1 b``, or the minimum-norm least-squares answer (singular values below
+        ``rtol`` of the largest dropped) when ``A`` is (nearly) singular (see ``_solve``)."""
+        ok = True
+        try:
+            x = np.linalg.solve(A, b)
+        except Exception:  # singular
+            ok = False
+            x = np.zeros_like(b)
+        if ok:
+            big = 0.0
+            for i in range(x.shape[0]):
+                if not np.isfinite(x[i]):
+                    ok = False
+                    break
+                big = max(big, abs(x[i]))
+        if ok:
+            bmax = 0.0
+            dmin = np.inf
+            for i in range(b.shape[0]):
+                bmax = max(bmax, abs(b[i]))
+                dmin = min(dmin, abs(A[i, i]))
+            if big <= 1e3 * (bmax / max(dmin, 1e-300)):
+                return x
+        return np.linalg.lstsq(A, b, rtol)[0]
+
+    @njit(cache=True)
+    def active_set(A, rhs, uni, active, max_iter, block_iter, tol, rtol):
+        """The active-set loop of :func:`solve_contacts`; ``active`` is updated in place.
+        Returns z, iterations, and whether it gave up (then PGS finishes)."""
+        nc = rhs.shape[0]
+        z = np.zeros(nc)
+        slack = np.empty(nc)
+        it = 0
+        while True:
+            z[:] = 0.0
+            na = 0
+            for i in range(nc):
+                if active[i]:
+                    na += 1
+            if na:
+                idx = np.empty(na, np.int64)
+                r = 0
+                for i in range(nc):
+                    if active[i]:
+                        idx[r] = i
+                        r += 1
+                Aa = np.empty((na, na))
+                ba = np.empty(na)
+                for r in range(na):
+                    ba[r] = rhs[idx[r]]
+                    for s in range(na):
+                        Aa[r, s] = A[idx[r], idx[s]]
+                za = solve_small(Aa, ba, rtol)
+                for r in range(na):
+                    z[idx[r]] = za[r]
+            any_neg = False
+            any_viol = False
+            zmin, imin = np.inf, -1
+            smin, jmin = np.inf, -1
+            for i in range(nc):
+                s = -rhs[i]
+                for j in range(nc):
+                    s += A[i, j] * z[j]
+                slack[i] = s
+                if active[i] and uni[i] and z[i] < 0.0:
+                    any_neg = True
+                    if z[i] < zmin:
+                        zmin, imin = z[i], i
+                if not active[i] and s < -tol:
+                    any_viol = True
+                    if s < smin:
+                        smin, jmin = s, i
+            if not any_neg and not any_viol:
+                return z, it, False
+            it += 1
+            if it > max_iter:
+                return z, it, True
+            if it <= block_iter:      # block pivots first: drop all adhesive, add all penetrating
+                for i in range(nc):
+                    if active[i] and uni[i] and z[i] < 0.0:
+                        active[i] = False
+                if not any_neg:
+                    for i in range(nc):
+                        if not active[i] and slack[i] < -tol:
+                            active[i] = True
+            elif any_neg:             # then one change at a time: most adhesive out first
+                active[imin] = False
+            else:                     # ... else the most penetrating in
+                active[jmin] = True
+
+    @njit(cache=True)
+    def contacts(A, rhs, uni, warm, has_warm, reg, rtol_c, max_iter, block_iter, rtol):
+        """:func:`solve_contacts` up to the stiffness: the regularized matrix, the tolerance,
+        the initial active set, the active-set loop and the final projection. Returns z, the
+        regularized A, active, iterations, whether the loop gave up, and the tolerance."""
+        nc = rhs.shape[0]
+        Ar = A.copy()
+        if nc:
+            s = 0.0
+            for i in range(nc):
+                s += abs(A[i, i])
+            s = reg * (s / nc)
+            for i in range(nc):
+                Ar[i, i] += s
+        big = 0.0
+        for i in range(nc):
+            big = max(big, abs(rhs[i]))
+        tol = rtol_c * max(1e-12, big)
+        active = np.empty(nc, np.bool_)
+        any_uni = False
+        for i in range(nc):
+            active[i] = (warm[i] if has_warm else rhs[i] > 0) or not uni[i]
+            if uni[i] and active[i]:
+                any_uni = True
+        if has_warm and not any_uni:
+            for i in range(nc):
+                active[i] = rhs[i] > 0 or not uni[i]
+        z, it, gave_up = active_set(Ar, rhs, uni, active, max_iter, block_iter, tol, rtol)
+        if not gave_up:
+            for i in range(nc):
+                if not active[i]:
+                    z[i] = 0.0
+                elif uni[i] and z[i] < 0.0:
+                    z[i] = 0.0
+        return z, Ar, active, it, gave_up, tol
+
+    @njit(cache=True)
+    def assemble(cand, req, cgeom, mdir, u_c, gp, gbody, gtarget, u_g, rest, geom_body,
+                 body_dofs, dir_geom, coarse, tcorners, tweights, xipos, opos, orot):
+        """The constraints of one step: unilateral contacts (``e = -m``) then three bilateral
+        rows per grasped point; their owners (sorted bodies), the rigid-motion rates ``G`` when
+        an owner has dofs, and the warm start (points in contact at the last step)."""
+        nc = cand.shape[0]
+        ngp = gp.shape[0]
+        mrow = nc + 3 * ngp
+        bodies = np.empty(nc + ngp, np.int64)
+        for i in range(nc):
+            bodies[i] = geom_body[cgeom[i]]
+        for i in range(ngp):
+            bodies[nc + i] = gbody[i]
+        owners = np.unique(bodies)
+        dynamic = False
+        for o in owners:
+            if body_dofs[o]:
+                dynamic = True
+        points = np.empty(mrow, np.int64)
+        e = np.zeros((mrow, 3))
+        rhs = np.empty(mrow)
+        uni = np.zeros(mrow, np.bool_)
+        own = np.empty(mrow, np.int64)
+        warm = np.ones(mrow, np.bool_)
+        for i in range(nc):
+            points[i] = cand[i]
+            s = req[i]
+            for a in range(3):
+                e[i, a] = -mdir[i, a]
+                s += mdir[i, a] * u_c[i, a]
+            rhs[i] = s
+            uni[i] = True
+            own[i] = np.searchsorted(owners, bodies[i])
+            warm[i] = dir_geom[cand[i]] >= 0
+        for r in range(ngp):
+            o = np.searchsorted(owners, gbody[r])
+            for a in range(3):
+                i = nc + 3 * r + a
+                points[i] = gp[r]
+                e[i, a] = 1.0
+                rhs[i] = gtarget[r, a] - rest[gp[r], a] - u_g[r, a]
+                own[i] = o
+        nb = owners.shape[0]
+        G = np.zeros((mrow, 6 * nb if dynamic else 0))
+        if dynamic:
+            com = np.empty((nb, 3))
+            for k in range(nb):
+                for a in range(3):
+                    s = 0.0
+                    for b in range(3):
+                        s += (xipos[owners[k], b] - opos[b]) * orot[b, a]
+                    com[k, a] = s
+            for i in range(mrow):
+                if i < nc:
+                    j = cand[i]
+                    t = np.zeros(3)
+                    for q in range(3):
+                        wq = tweights[j, q]
+                        if wq != 0.0:
+                            for a in range(3):
+                                t[a] += wq * coarse[tcorners[j, q], a]
+                else:
+                    t = gtarget[(i - nc) // 3].copy()
+                o = own[i]
+                r0, r1, r2 = t[0] - com[o, 0], t[1] - com[o, 1], t[2] - com[o, 2]
+                e0, e1, e2 = e[i, 0], e[i, 1], e[i, 2]
+                G[i, 6 * o + 0], G[i, 6 * o + 1], G[i, 6 * o + 2] = e0, e1, e2
+                G[i, 6 * o + 3] = r1 * e2 - r2 * e1
+                G[i, 6 * o + 4] = r2 * e0 - r0 * e2
+                G[i, 6 * o + 5] = r0 * e1 - r1 * e0
+        return points, e, rhs, uni, owners, own, G, dynamic, warm
+
+    @njit(cache=True)
+    def loads(cand, cgeom, mdir, gp, gbody, ginstr, z, geom_body, geom_instrument, owners,
+              corners, weights, n_instruments):
+        """Forces on the organ per loaded point (sorted), their owners and instruments, the
+        nodal split onto their face corners, and the force on each instrument (organ frame)."""
+        nc = cand.shape[0]
+        ngp = gp.shape[0]
+        tot = nc + ngp
+        pts = np.empty(tot, np.int64)
+        F = np.zeros((tot, 3))
+        body = np.empty(tot, np.int64)
+        ins = np.empty(tot, np.int64)
+        keep = np.zeros(tot, np.bool_)
+        for i in range(nc):
+            pts[i] = cand[i]
+            for a in range(3):
+                F[i, a] = -z[i] * mdir[i, a]
+            body[i] = geom_body[cgeom[i]]
+            ins[i] = geom_instrument[cgeom[i]]
+        for r in range(ngp):
+            i = nc + r
+            pts[i] = gp[r]
+            for a in range(3):
+                F[i, a] = z[nc + 3 * r + a]
+            body[i] = gbody[r]
+            ins[i] = ginstr[r]
+        for i in range(tot):
+            keep[i] = F[i, 0] != 0.0 or F[i, 1] != 0.0 or F[i, 2] != 0.0
+        sel = np.flatnonzero(keep)
+        if ngp:
+            sel = sel[np.argsort(pts[sel], kind="mergesort")]
+        k = sel.shape[0]
+        f_pts = pts[sel]
+        f_org = F[sel]
+        f_owner = np.empty(k, np.int64)
+        f_instr = ins[sel]
+        nodes = np.empty(3 * k, np.int64)
+        nodal = np.empty((3 * k, 3))
+        instrument = np.zeros((n_instruments, 3))
+        for r in range(k):
+            i = sel[r]
+            f_owner[r] = np.searchsorted(owners, body[i])
+            p = pts[i]
+            for q in range(3):
+                nodes[3 * r + q] = corners[p, q]
+                for a in range(3):
+                    nodal[3 * r + q, a] = weights[p, q] * F[i, a]
+            for a in range(3):
+                instrument[ins[i], a] -= F[i, a]
+        # the nodal load on distinct vertices, summed in the order of the points
+        verts = np.unique(nodes)
+        load = np.zeros((verts.shape[0], 3))
+        for r in range(3 * k):
+            s = np.searchsorted(verts, nodes[r])
+            for a in range(3):
+                load[s, a] += nodal[r, a]
+        return f_pts, f_org, f_owner, f_instr, verts, load, instrument
+
+    _GEOMETRY = SimpleNamespace(interval=interval, normal=normal, detect=detect,
+                                capacitance=capacitance, active_set=active_set, contacts=contacts,
+                                assemble=assemble, loads=loads, winding=winding)
     return _GEOMETRY
 
 
@@ -536,7 +1137,7 @@ _GEOMETRY = None
 
 def _line_interval_fast(kind, size, pos, mat, points, directions):
     """:func:`line_interval`, compiled."""
-    interval = _compiled_geometry()[0]
+    interval = _compiled_geometry().interval
     m = len(points)
     lo, hi = np.empty(m), np.empty(m)
     interval(int(kind), np.asarray(size, dtype=float), np.asarray(pos, dtype=float),
@@ -547,7 +1148,7 @@ def _line_interval_fast(kind, size, pos, mat, points, directions):
 
 def _outward_normal_fast(kind, size, pos, mat, points):
     """:func:`outward_normal`, compiled."""
-    normal = _compiled_geometry()[1]
+    normal = _compiled_geometry().normal
     out = np.empty((len(points), 3))
     normal(int(kind), np.asarray(size, dtype=float), np.asarray(pos, dtype=float),
            np.asarray(mat, dtype=float).reshape(3, 3), np.ascontiguousarray(points, dtype=float), out)
@@ -656,18 +1257,23 @@ class MaskedCompliance:
         fixed = np.asarray(response.fixed, dtype=bool)
         self._position = np.full(len(fixed), -1, dtype=np.int64)
         self._position[response.free] = np.arange(len(response.free))
-        self._unit = _unit_operator(response)
+        self._unit = np.asarray(_unit_operator(response))
         self._E = float(response.young_modulus)
         pos = self._position[points.corners]                       # (p, 3), -1 on held corners
         self._weights = np.where(pos >= 0, points.weights, 0.0)
         self._dof = 3 * np.maximum(pos, 0)[:, :, None] + np.arange(3)   # (p, 3 corners, 3)
         #: (p,) bool: points entirely on held vertices (no compliance: they cannot move)
         self.held = ~(self._weights > 0).any(axis=1)
+        self._corners = np.ascontiguousarray(points.corners, dtype=np.int64)
+        self._vmark = np.zeros(len(fixed), np.int64)     # scratch of the compiled gather
+        self._vslot = np.zeros(len(fixed), np.int64)
+        self._stamp = np.zeros(1, np.int64)
+        self._kernel = _compiled_geometry().capacitance
 
     @classmethod
     def of_organ(cls, organ, points: ContactPoints) -> "MaskedCompliance":
         """The operator an :class:`mjbem.organ.Organ` steps with (shared, not copied)."""
-        response = getattr(organ, "_response", None)
+        response = getattr(organ, "response", None)
         if response is None:
             response = organ.compliance
             if organ.mask is not None:
@@ -684,7 +1290,8 @@ class MaskedCompliance:
         Computed at the vertex level: ``A = Y X Y^T`` with ``X`` the compliance between the
         touched points' face corners (one gather of ``(3 v)^2`` entries) and ``Y`` the sparse
         map of each constraint onto its corners (barycentric weight times direction), so the
-        cost grows with the touched area, not with the number of points squared times 81.
+        cost grows with the touched area, not with the number of points squared times 81. One
+        compiled call (``_compiled_geometry().capacitance``).
 
         Parameters
         ----------
@@ -695,26 +1302,14 @@ class MaskedCompliance:
         -------
         A : (c, c) float (m/N)
         """
-        points = np.asarray(points, dtype=np.int64)
-        c = len(points)
-        if c == 0:
+        points = np.ascontiguousarray(points, dtype=np.int64)
+        if len(points) == 0:
             return np.zeros((0, 0))
-        corners = self.points.corners[points]                      # (c, 3)
-        verts, slot = np.unique(corners.ravel(), return_inverse=True)
-        pos = self._position[verts]
-        free = pos >= 0
-        X = np.zeros((3 * len(verts), 3 * len(verts)))
-        if free.any():
-            dof = (3 * pos[free][:, None] + np.arange(3)).ravel()
-            sub = np.asarray(self._unit[np.ix_(dof, dof)], dtype=float).T / self._E
-            fdof = (3 * np.flatnonzero(free)[:, None] + np.arange(3)).ravel()
-            X[np.ix_(fdof, fdof)] = sub
-        w = self._weights[points]                                  # (c, 3) free weights
-        vals = (w[:, :, None] * np.asarray(directions, dtype=float)[:, None, :]).reshape(c, 9)
-        cols = (3 * slot.reshape(c, 3)[:, :, None] + np.arange(3)).reshape(c, 9)
-        Y = np.zeros((c, 3 * len(verts)))
-        np.add.at(Y, (np.repeat(np.arange(c), 9), cols.ravel()), vals.ravel())
-        return Y @ X @ Y.T
+        if points.min() < 0 or points.max() >= len(self.points):
+            raise ValueError(f"points must index the {len(self.points)} contact points")
+        directions = np.ascontiguousarray(directions, dtype=float).reshape(len(points), 3)
+        return self._kernel(self._unit, self._position, self._corners, self._weights, points,
+                            directions, 1.0 / self._E, self._vmark, self._vslot, self._stamp)
 
     def block(self, rows, cols) -> np.ndarray:
         """``C[rows, cols]`` as a ``(3 len(rows), 3 len(cols))`` float64 array (m/N)."""
@@ -736,7 +1331,7 @@ def _unit_operator(compliance):
     Uses :class:`mjbem.bem.Compliance`'s stored array when present (no copy); otherwise builds
     it once from ``compliance.matrix()``.
     """
-    unit = getattr(compliance, "_unit", None)
+    unit = getattr(compliance, "unit_operator", None)
     if unit is not None:
         return unit
     free = np.asarray(compliance.free)
@@ -823,49 +1418,32 @@ def solve_contacts(A, rhs, unilateral, G=None, warm=None):
     active : (c,) bool
         Constraints carrying force (all bilateral ones, the active contacts).
     """
-    rhs = np.asarray(rhs, dtype=float)
-    uni = np.asarray(unilateral, dtype=bool)
+    rhs = np.ascontiguousarray(rhs, dtype=float)
+    uni = np.ascontiguousarray(unilateral, dtype=bool)
     nc = len(rhs)
-    A = np.array(A, dtype=float)
-    if nc:
-        A += np.eye(nc) * (REGULARIZATION * np.mean(np.abs(np.diag(A))))
-    tol = COMPLEMENTARITY_RTOL * max(1e-12, float(np.max(np.abs(rhs))) if nc else 0.0)
-
-    active = (rhs > 0) | ~uni if warm is None else (np.asarray(warm, dtype=bool) | ~uni)
-    if warm is not None and not active[uni].any():
-        active = (rhs > 0) | ~uni
-    z = np.zeros(nc)
-    iterations = 0
-    while True:
-        z[:] = 0.0
-        if active.any():
-            z[active] = _solve(A[np.ix_(active, active)], rhs[active])
-        neg = active & uni & (z < 0)
-        slack = A @ z - rhs
-        viol = ~active & (slack < -tol)
-        if not neg.any() and not viol.any():
-            break
-        iterations += 1
-        if iterations > MAX_ACTIVE_SET_ITERATIONS:
-            # dependent constraints (points close together on one face) can make the pivots
-            # cycle: finish with projected Gauss-Seidel from the current forces, which
-            # converges for a positive semi-definite A whatever its rank
-            z = _pgs(A, rhs, uni, np.where(uni, np.maximum(z, 0.0), z), PGS_SWEEPS, tol)
-            active = ~uni | (z > 0)
-            break
-        if iterations <= BLOCK_ITERATIONS:   # block pivots first: drop all adhesive, add all
-            active[neg] = False                  # penetrating (a few solves for a big patch)
-            if not neg.any():
-                active[viol] = True
-        elif neg.any():  # then one change at a time (cannot cycle): most adhesive out first
-            active[np.flatnonzero(neg)[np.argmin(z[neg])]] = False
-        else:            # ... else the most penetrating in
-            active[np.flatnonzero(viol)[np.argmin(slack[viol])]] = True
-    z = np.where(active, z, 0.0)
-    z[uni] = np.maximum(z[uni], 0.0)
+    A = np.ascontiguousarray(A, dtype=float)
+    if A.shape != (nc, nc) or uni.shape != (nc,):
+        raise ValueError(f"A must be ({nc}, {nc}) and unilateral ({nc},); got {A.shape}, {uni.shape}")
+    has_warm = warm is not None
+    warm = np.ascontiguousarray(warm, dtype=bool) if has_warm else uni
+    # compiled: regularize (Tikhonov, REGULARIZATION of the mean diagonal), start from the warm
+    # set (or the penetrating points), then the active-set loop: solve with the current set,
+    # drop adhesive contacts, add penetrating ones (whole blocks for BLOCK_ITERATIONS, then
+    # one at a time)
+    z, A, active, iterations, gave_up, tol = _compiled_geometry().contacts(
+        A, rhs, uni, warm, has_warm, REGULARIZATION, COMPLEMENTARITY_RTOL,
+        MAX_ACTIVE_SET_ITERATIONS, BLOCK_ITERATIONS, RANK_RTOL)
+    if gave_up:
+        # dependent constraints (points close together on one face) can make the pivots
+        # cycle: finish with projected Gauss-Seidel from the current forces, which
+        # converges for a positive semi-definite A whatever its rank
+        z = _pgs(A, rhs, uni, np.where(uni, np.maximum(z, 0.0), z), PGS_SWEEPS, tol)
+        active = ~uni | (z > 0)
+        z = np.where(active, z, 0.0)
+        z[uni] = np.maximum(z[uni], 0.0)
 
     nb = 0 if G is None else G.shape[1]
-    K = np.zeros((nb, nb))
+    K = _EMPTY_K if nb == 0 else np.zeros((nb, nb))
     if nb and active.any():
         # from the symmetric part of A (the BEM operator is symmetric to a few per cent) and
         # its positive spectrum: K is positive semi-definite, so the implicit force damps
@@ -999,6 +1577,8 @@ class _Grasp:
     local: np.ndarray         # (g, 3) positions in that body's frame (m)
     opening: float            # jaw distance at capture (m)
     stops: list = dataclasses.field(default_factory=list)  # (joint, original range) to restore
+    # (actuator, original ctrlrange, original ctrllimited, ctrl at the stop, joint per ctrl)
+    ctrl_stops: list = dataclasses.field(default_factory=list)
 
 
 class OrganCoupling:
@@ -1034,6 +1614,12 @@ class OrganCoupling:
     held_contacts : int
         Points on the held region inside an instrument at the last step (reported; they
         cannot move and take no force).
+    timings : dict of str -> float
+        Seconds the last :meth:`step` spent per part (the paper's Table 2 rows): ``contact
+        detection``, ``capacitance solve``, ``BEM product``, ``springs``, ``forces to MuJoCo``.
+    stats : dict
+        The last step's ``candidates``, ``active`` points, ``grasped`` points, active-set
+        ``iterations`` and whether the capacitance matrix was reused (``matrix_reused``).
     """
 
     def __init__(self, organ, model, instruments, *, pos=(0.0, 0.0, 0.0), rot=None,
@@ -1076,9 +1662,7 @@ class OrganCoupling:
             p_ = len(self.points)
             self._t_corners = np.repeat(np.arange(p_)[:, None], 3, axis=1)
             self._t_weights = np.tile([1.0, 0.0, 0.0], (p_, 1))
-        self._mark = np.zeros(len(self.points), np.int64)
-        self._stamp = 0
-        self._kernel = _compiled_geometry()[2]
+        self._kernels = _compiled_geometry()
         self.C = MaskedCompliance.of_organ(organ, self.points)
         self._geoms = np.asarray([g for ins in self.instruments for g in ins.geoms], dtype=np.int64)
         self._geom_instrument = np.asarray(
@@ -1097,6 +1681,36 @@ class OrganCoupling:
         self._has_jaws = any(ins.jaws is not None for ins in self.instruments)
         self._rest_lo = self.points.rest.min(axis=0)
         self._rest_hi = self.points.rest.max(axis=0)
+        # per-step arrays, allocated once (the compiled detection writes into them)
+        ng, npts = len(self._geoms), len(self.points)
+        self._kinds = np.asarray(self._geom_type, dtype=np.int64)
+        self._body_dofs = np.zeros(model.nbody, dtype=bool)
+        for b in range(model.nbody):
+            self._body_dofs[b] = _has_dofs(model, b)
+        self._jaw_geom = np.zeros(ng, dtype=bool)          # geoms on a grasper's jaw bodies
+        for k, ins in enumerate(self.instruments):
+            if ins.jaws is not None:
+                self._jaw_geom |= (self._geom_instrument == k) & np.isin(self._geom_body, ins.jaws)
+        self._held_points = np.ascontiguousarray(self.C.held)
+        self._rest_v = np.ascontiguousarray(surfaces.coarse.vertices, dtype=float)
+        self._rest_f = np.ascontiguousarray(surfaces.coarse.faces, dtype=np.int64)
+        self._mark = np.zeros(npts, np.int64)
+        self._slot = np.zeros(npts, np.int64)
+        self._stamp = np.zeros(1, np.int64)
+        self._vbuf = np.zeros(n if self._refined else len(self.points), np.int64)
+        self._pbuf = np.zeros(npts, np.int64)
+        cap = max(1, ng * npts)
+        self._b_p, self._b_g = np.zeros(cap, np.int64), np.zeros(cap, np.int64)
+        self._b_lo, self._b_un, self._b_m = np.zeros(cap), np.zeros(cap), np.zeros((cap, 3))
+        self._gpos, self._gmat = np.zeros((ng, 3)), np.zeros((ng, 3, 3))
+        self._ppos, self._pmat = np.zeros((ng, 3)), np.zeros((ng, 3, 3))
+        self._zeros3 = np.zeros((0, 3))
+        self._bounds = np.zeros(7)                          # targets' box and max displacement
+        self._bounds_revision = None
+        self._empty1 = np.zeros(0)
+        self._grid = _rest_grid(np.asarray(rest if not self._refined else cv, dtype=float),
+                                self._edge_max)
+        self.timings = {}
         self.reset()
 
     # -----------------------------------------------------------------------------------------
@@ -1110,7 +1724,10 @@ class OrganCoupling:
             if model is not None:
                 self._restore_stops(model, grasp)
         g = len(self._geoms)
-        self._prev_geom_pose = None
+        self._has_prev = False
+        self._bounds_revision = None
+        self._clear = np.zeros(g, bool)                     # geoms known to be far (see detect)
+        self._clear_pose = np.zeros((g, 13))
         self._touching = np.zeros(g, bool)
         self._inside_geom = np.zeros(g, bool)
         self.inside = np.zeros(len(self.instruments), bool)
@@ -1119,14 +1736,15 @@ class OrganCoupling:
         self.solution = None
         self.held_contacts = 0
         self._warm = np.zeros(0, np.int64)
-        self._last_active = np.zeros(0, np.int64)
         self._dir = np.zeros((len(self.points), 3))          # frozen push directions (m)
         self._dir_geom = np.full(len(self.points), -1, np.int64)
         self._external = None
-        self._box, self._box_key = None, None
         self._applied_bodies = np.zeros(0, np.int64)
         self._applied = np.zeros((0, 6))
-        self.stats = {"candidates": 0, "active": 0, "grasped": 0, "iterations": 0}
+        self._A_key = None                                  # (points, e) behind the cached A
+        self._A = None
+        self.stats = {"candidates": 0, "active": 0, "grasped": 0, "iterations": 0,
+                      "matrix_reused": False}
 
     def set_external_forces(self, particles=None, forces=None) -> None:
         """Loads on the organ other than the instruments': forces (N, world frame) at particles,
@@ -1138,38 +1756,10 @@ class OrganCoupling:
         f = np.asarray(forces, dtype=float).reshape(-1, 3) @ self.rot   # world -> organ frame
         self._external = (np.asarray(particles, dtype=np.int64), f)
 
-    def _near_geoms(self, gpos, gmat, moved) -> np.ndarray:
-        """(g,) bool: geoms whose world-aligned box, grown by the slack, meets the box of the
-        organ's targets (or that hold points from the last step)."""
-        box_lo, box_hi = self._target_box(self._coarse_targets())
-        ext = np.einsum("gij,gj->gi", np.abs(gmat), self._half_extents)   # (g, 3) world half-box
-        slack = (CONTACT_MARGIN + moved + self._edge_max)[:, None]
-        near = np.all((gpos + ext + slack >= box_lo) & (gpos - ext - slack <= box_hi), axis=1)
-        if self._warm.size:
-            near[np.unique(self._dir_geom[self._warm])] = True
-        return near
-
-    def _target_box(self, coarse):
-        """Bounding box of the coarse targets; recomputed only when the targets moved."""
-        key = (self.organ.settled, self.organ.time if not self.organ.settled else None)
-        if self._box_key != key or self._box is None:
-            self._box = (coarse.min(axis=0), coarse.max(axis=0))
-            self._box_key = key if self.organ.settled else None
-        return self._box
-
     def _coarse_targets(self) -> np.ndarray:
         """(n, 3) targets of the coarse vertices (refined points), or of the particles."""
         t = self.organ.particle_targets
         return t[: self._n_coarse] if self._refined else t
-
-    def _points_of(self, verts) -> np.ndarray:
-        """Contact points with a face corner among ``verts`` (sorted, unique)."""
-        if not self._refined:
-            return np.asarray(verts, dtype=np.int64)
-        if len(verts) == 0:
-            return np.zeros(0, np.int64)
-        ptr, ind = self._vp_indptr, self._vp_indices
-        return np.unique(np.concatenate([ind[ptr[v] : ptr[v + 1]] for v in verts]))
 
     def point_targets(self, idx=None) -> np.ndarray:
         """Current elastic target positions of contact points (organ frame, m)."""
@@ -1207,129 +1797,151 @@ class OrganCoupling:
 
     def step(self, model, data, dt: float) -> None:
         """One coupling step at the current MuJoCo pose (call between ``mj_step1`` and
-        ``mj_step2``): contacts, organ load and ``organ.step(dt)``, contact particles on the
+        ``mj_step2``, or before ``mj_step`` for RK4 models, see :mod:`mjbem.scene`): contacts, organ load and ``organ.step(dt)``, contact particles on the
         instruments, ``data.xfrc_applied`` of instrument bodies with dofs, ``instrument_forces``.
+
+        :attr:`timings` holds the seconds each part took (the paper's Table 2 rows):
+        ``contact detection``, ``capacitance solve`` (constraints, matrix, active set), ``BEM
+        product`` (load -> targets), ``springs``, ``forces to MuJoCo``.
         """
+        clock = time.perf_counter
+        t0 = clock()
         organ, pts = self.organ, self.points
         if self.C.young_modulus != organ.material.young_modulus:   # material changed
             self.C = MaskedCompliance.of_organ(organ, pts)
+            self._A_key = None
 
-        # 1. instrument geoms in the organ frame, and how far each moved since the last step
-        gpos = self.to_organ(data.geom_xpos[self._geoms])
-        gmat = np.einsum("ji,gjk->gik", self.rot, data.geom_xmat[self._geoms].reshape(-1, 3, 3))
-        moved = (np.zeros(len(gpos)) if self._prev_geom_pose is None
-                 else np.linalg.norm(gpos - self._prev_geom_pose[0], axis=1))
-
-        # 2. candidates, the direction each is pushed in, and their required displacement
-        near = self._near_geoms(gpos, gmat, moved)
-        cand, req, cgeom, un, mdir = self._candidates(near, gpos, gmat, moved)
+        # 1-2. instrument geoms in the organ frame; candidates, the direction each is pushed in,
+        #      and their required displacement (one compiled call)
+        cand, req, cgeom, un, mdir = self._candidates(data)
+        t1 = clock()
         # nothing touched, held or loaded: an untouched organ costs (almost) nothing
         if not cand.size and not self.grasps and not self._warm.size and self._external is None:
-            self._prev_geom_pose = (gpos, gmat)
             if self.solution is None or self.solution.points.size:
                 organ.clear_forces()
-                self.solution = ContactSolution(_EMPTY_INT, np.zeros((0, 3)), _EMPTY_INT,
+                self.solution = ContactSolution(_EMPTY_INT, self._zeros3, _EMPTY_INT,
                                                 np.zeros((0, 0)), 0)
                 self.instrument_forces[:] = 0.0
                 self.stats.update(candidates=0, active=0, grasped=0, iterations=0)
-                self._apply_to_bodies(model, data, _EMPTY_INT, _EMPTY_INT, None, None, None, dt)
+                self._apply_to_bodies(model, data, _EMPTY_INT, _EMPTY_INT, None, None, None, dt,
+                                      False)
+            t2 = clock()
             organ.step(dt)
+            t3 = clock()
+            self._record(t1 - t0, 0.0, 0.0, organ, t3 - t2, 0.0, 0.0)
             return
-
-        self._prev_geom_pose = (gpos, gmat)
 
         # 3. grasps: capture tissue both jaws press, release when the jaws open. The grasped
         #    vertices follow the grasper rigidly; its own contacts are left to the grasp.
-        self._update_grasps(model, data, None, cand, req, cgeom, un)
-        gp, gbody, glocal, ginstr = self._grasped()
-        if gp.size:
+        if self.grasps or self._jaw_geom[cgeom].any():
+            self._update_grasps(model, data, None, cand, req, cgeom, un)
+        if self.grasps:
+            gp, gbody, glocal, ginstr = self._grasped()
             keep = ~np.isin(self._geom_instrument[cgeom], ginstr) & ~np.isin(cand, gp)
             cand, req, cgeom, mdir = cand[keep], req[keep], cgeom[keep], mdir[keep]
-        gtarget = self.to_organ(data.xpos[gbody] + np.einsum(
-            "gij,gj->gi", data.xmat[gbody].reshape(-1, 3, 3), glocal))
+            gtarget = self.to_organ(data.xpos[gbody] + np.einsum(
+                "gij,gj->gi", data.xmat[gbody].reshape(-1, 3, 3), glocal))
+        else:
+            gp = gbody = ginstr = _EMPTY_INT
+            gtarget = self._zeros3
 
         # 4. capacitance solve on the touched points: each point's displacement from rest
         #    along e = -m must reach the geom's surface on its line (less what the external
         #    loads give); a grasped point's tangential displacement is the jaw's.
-        ids = np.unique(np.r_[cand, gp]).astype(np.int64)
-        cbody = self._geom_body[cgeom]
-        owners = np.unique(np.r_[cbody, gbody]).astype(np.int64)
-        K = np.zeros((6 * len(owners), 6 * len(owners)))
-        com = self.to_organ(data.xipos[owners])              # owners' reference points
+        if self._external is not None:
+            u_c, u_g = self._external_displacement(cand), self._external_displacement(gp)
+        else:
+            u_c = u_g = self._zeros3 if not cand.size else np.zeros((len(cand), 3))
+            if gp.size:
+                u_g = np.zeros((len(gp), 3))
+        k = self._kernels
+        point, e, rhs, uni, owners, own, G, dynamic, warm = k.assemble(
+            cand, req, cgeom, mdir, u_c, gp, gbody, gtarget, u_g, pts.rest, self._geom_body,
+            self._body_dofs, self._dir_geom, self._coarse_targets(), self._t_corners,
+            self._t_weights, data.xipos, self.pos, self.rot)
+        # the previous step's contacts let go of their directions; the new ones are kept below
+        self._dir_geom[self._warm] = -1
+        self._warm = _EMPTY_INT
         iters = 0
-        f_pts, f_org = np.zeros(0, np.int64), np.zeros((0, 3))
-        f_owner = f_instr = np.zeros(0, np.int64)
-        self._warm = np.zeros(0, np.int64)
-        self._dir_geom[:] = -1
-        if ids.size:
-            u_ext = self._external_displacement(ids)
-            slot = np.searchsorted(ids, cand)
-            gslot = np.searchsorted(ids, gp)
-            point = np.r_[slot, np.repeat(gslot, 3)]
-            e = np.r_[-mdir, np.tile(np.eye(3), (len(gp), 1))]
-            held = gtarget - pts.rest[gp] - u_ext[gslot]
-            rhs = np.r_[req - np.einsum("ij,ij->i", -mdir, u_ext[slot]), held.ravel()]
-            uni = np.r_[np.ones(len(cand), bool), np.zeros(3 * len(gp), bool)]
-            body = np.r_[cbody, np.repeat(gbody, 3)]
-            own = np.searchsorted(owners, body)
-            arm = np.r_[self.point_targets(cand), np.repeat(gtarget, 3, axis=0)] - com[own]
-            G = np.zeros((len(rhs), 6 * len(owners)))
-            rows = np.arange(len(rhs))
-            for k in range(3):
-                G[rows, 6 * own + k] = e[:, k]
-                G[rows, 6 * own + 3 + k] = np.cross(arm, e)[:, k]
-            warm = np.r_[np.isin(cand, self._last_active), np.ones(3 * len(gp), bool)]
-            A = self.C.constraint_matrix(ids[point], e)
-            dynamic = any(self._body_has_dofs.get(int(b), False) for b in owners)
-            z, K, iters, active = solve_contacts(A, rhs, uni, G if dynamic else None, warm=warm)
-            if not dynamic:
-                K = np.zeros((6 * len(owners), 6 * len(owners)))
+        f_pts, f_org, f_owner = _EMPTY_INT, self._zeros3, _EMPTY_INT
+        nodes, nodal = _EMPTY_INT, self._zeros3
+        instrument = np.zeros((len(self.instruments), 3))
+        K = np.zeros((6 * len(owners), 6 * len(owners)))
+        if len(rhs):
+            A = self._constraint_matrix(point, e)
+            z, Kd, iters, active = solve_contacts(A, rhs, uni, G if dynamic else None, warm=warm)
+            if dynamic:
+                K = Kd
             ac = active[: len(cand)]
-            self._last_active = cand[ac]
             self._warm = cand[ac]
             # directions stay fixed while a point is in contact
-            self._dir_geom[cand[ac]] = cgeom[ac]
-            self._dir[cand[ac]] = mdir[ac]
-            # forces on the organ per point (N): sum of its constraints' z e
-            force = np.zeros((len(ids), 3))
-            np.add.at(force, point, z[:, None] * e)
-            carry = np.flatnonzero(np.any(force != 0.0, axis=1))
-            f_pts, f_org = ids[carry], force[carry]
-            # which instrument body each loaded point belongs to (its deepest geom, or its jaw)
-            pbody = np.full(len(ids), -1, np.int64)
-            pinstr = np.full(len(ids), -1, np.int64)
-            pbody[slot], pinstr[slot] = cbody, self._geom_instrument[cgeom]
-            pbody[gslot], pinstr[gslot] = gbody, ginstr
-            f_owner = np.searchsorted(owners, pbody[carry])
-            f_instr = pinstr[carry]
+            self._dir_geom[self._warm] = cgeom[ac]
+            self._dir[self._warm] = mdir[ac]
+            # forces on the organ per point (N), split onto the points' coarse face corners
+            f_pts, f_org, f_owner, _, nodes, nodal, instrument = k.loads(
+                cand, cgeom, mdir, gp, gbody, ginstr, z, self._geom_body, self._geom_instrument,
+                owners, self._t_corners if not self._refined else pts.corners, pts.weights,
+                len(self.instruments))
         self.stats.update(candidates=int(cand.size), active=int(self._warm.size),
                           grasped=int(gp.size), iterations=int(iters))
         self.solution = ContactSolution(points=f_pts, forces=f_org, owner=f_owner, stiffness=K,
                                         iterations=iters)
+        t2 = clock()
 
         # 5. the organ: contact and external forces in -> mask, BEM targets, springs
-        organ.clear_forces()
-        if f_pts.size:                          # split onto the points' coarse face corners
-            w = pts.weights[f_pts]
-            organ.apply_forces((w[:, :, None] * f_org[:, None, :]).reshape(-1, 3),
-                               vertices=pts.corners[f_pts].ravel())
+        if self._refined and hasattr(organ, "set_load"):
+            organ.set_load(nodes, nodal)            # distinct, sorted coarse vertices
+        else:
+            organ.clear_forces()
+            if f_pts.size:
+                if self._refined:
+                    organ.apply_forces(nodal, vertices=nodes)
+                else:
+                    organ.apply_forces(f_org, particles=f_pts)
         if self._external is not None:
             organ.apply_forces(self._external[1], particles=self._external[0])
+        t3 = clock()
         organ.step(dt)
+        t4 = clock()
         #    contact particles sit on the instruments; their neighbours lag with the viscosity
         placed = f_pts[f_pts < self._n_coarse] if self._refined else f_pts
         if placed.size:
-            _place_particles(organ, placed, self.point_targets(placed))
+            organ.place_particles(placed, self.point_targets(placed))
+        t5 = clock()
 
         # 6. forces on the instruments: sensors, and xfrc_applied for bodies with dofs
-        self.instrument_forces[:] = 0.0
-        if f_pts.size:
-            np.add.at(self.instrument_forces, f_instr, -f_org @ self.rot.T)
-        self._apply_to_bodies(model, data, owners, f_pts, f_org, f_owner, K, dt)
+        np.matmul(instrument, self.rot.T, out=self.instrument_forces)
+        self._apply_to_bodies(model, data, owners, f_pts, f_org, f_owner, K, dt, dynamic)
+        self._record(t1 - t0, t2 - t1, t3 - t2, organ, t4 - t3, t5 - t4, clock() - t5)
+
+    def _record(self, detection, solve, load, organ, organ_s, placing, forces) -> None:
+        """:attr:`timings` of the last step (s): the load handed to the organ and its target
+        update are the BEM product; its spring update and the contact particles placed on
+        the instruments are the springs."""
+        targets = organ.step_timings.get("targets", 0.0) if hasattr(organ, "step_timings") else 0.0
+        self.timings = {"contact detection": detection, "capacitance solve": solve,
+                        "BEM product": load + targets,
+                        "springs": max(organ_s - targets, 0.0) + placing,
+                        "forces to MuJoCo": forces}
+
+    def _constraint_matrix(self, points, e) -> np.ndarray:
+        """:meth:`MaskedCompliance.constraint_matrix`, reused while the constraint set (points
+        and directions, bit for bit) is the one behind the last matrix (a held press)."""
+        key = self._A_key
+        if (key is not None and key[0].shape == points.shape and np.array_equal(key[0], points)
+                and np.array_equal(key[1], e)):
+            self.stats["matrix_reused"] = True
+            return self._A
+        C = self.C
+        self._A = C._kernel(C._unit, C._position, C._corners, C._weights, points, e, 1.0 / C._E,
+                            C._vmark, C._vslot, C._stamp)
+        self._A_key = (points, e)
+        self.stats["matrix_reused"] = False
+        return self._A
 
     # -----------------------------------------------------------------------------------------
 
-    def _candidates(self, near_geoms, gpos, gmat, moved, _unused=None):
+    def _candidates(self, data):
         """Points that instrument geoms reach, with the direction each is pushed in.
 
         Each point ``i`` in reach of a geom gets a line ``rest_i + s m_i``, where ``m_i`` points
@@ -1347,6 +1959,12 @@ class OrganCoupling:
         first step), started inside: it is reported in :attr:`inside` and ignored until it no
         longer touches.
 
+        Broadphase on the coarse targets (the deformed shape): the organ's box first, then the
+        vertices within reach; a point is near when one of its face corners is within reach
+        plus the longest edge. All of it is one compiled call
+        (``_compiled_geometry().detect``); the geoms' poses in the organ frame are left in
+        ``_gpos`` / ``_gmat`` and become the next step's "last pose".
+
         Returns
         -------
         points : (c,) int
@@ -1360,103 +1978,36 @@ class OrganCoupling:
             ``m`` per point (organ frame, unit).
         """
         pts = self.points
-        prev = self._prev_geom_pose
-        out = []
-        self.held_contacts = 0
-        # broadphase on the coarse targets (the deformed shape): the organ's box first, then the
-        # vertices within reach; a point is near when one of its face corners is within reach
-        # plus the longest edge
-        coarse = self._coarse_targets()
-        any_frozen = bool(self._warm.size)
-        for k in range(len(gpos)):
-            if not near_geoms[k]:
-                self._touching[k] = self._inside_geom[k] = False
-                continue
-            frozen = np.flatnonzero(self._dir_geom == k) if any_frozen else _EMPTY_INT
-            # the geom's oriented box (a long shaft's bounding sphere would take in the organ),
-            # nothing closer than the slack (a face point is at most an edge length closer to
-            # the geom than the nearest of its corners), the points on those faces, their
-            # directions and line intervals: compiled (mjbem.coupling._compiled_geometry)
-            kind, size = self._geom_type[k], self._geom_size[k]
-            slack = CONTACT_MARGIN + moved[k] + self._edge_max
-            self._stamp += 1
-            near, lo, hi, un, m, skip = self._kernel(
-                kind, size, self._half_extents[k], gpos[k], gmat[k], prev is not None,
-                prev[0][k] if prev is not None else gpos[k], prev[1][k] if prev is not None else gmat[k],
-                slack, not self._touching[k], coarse, self._vp_indptr, self._vp_indices,
-                self._t_corners, self._t_weights, pts.rest, pts.normals, self._dir, self._dir_geom,
-                frozen, self._mark, self._stamp)
-            if skip or near.size == 0:
-                self._touching[k] = self._inside_geom[k] = False
-                continue
-            was = np.isin(near, self._warm)
-            hit = np.isfinite(lo) & ((lo - un < CONTACT_MARGIN) | was)
-            near, lo, un, m = near[hit], lo[hit], un[hit], m[hit]
-            held = self.C.held[near]
-            self.held_contacts += int(np.count_nonzero(held & (lo < un)))
-            near, lo, un, m = near[~held], lo[~held], un[~held], m[~held]
-            pen = un - lo                                   # penetration of the targets (m)
-            # in contact: penetrating, or holding points from the last step (a resolved contact
-            # has pen = 0 to rounding, which must not look like a new onset every step)
-            touching = bool(np.any(pen > 0)) or (self._touching[k] and bool(np.any(np.isin(near, self._warm))))
-            if touching and not self._touching[k]:
-                j = int(np.argmax(pen))
-                if m[j] @ pts.normals[near[j]] < 0.0:
-                    # it touches the surface from the organ's inner side
-                    self._inside_geom[k] = True
-                elif pen[j] <= ONSET_TOLERANCE:
-                    self._inside_geom[k] = False
-                else:
-                    q = pts.rest[near[j]] + lo[j] * m[j]
-                    if prev is not None:
-                        plo, _ = _line_interval_fast(kind, size, prev[0][k], prev[1][k],
-                                               pts.rest[near[j : j + 1]], m[j : j + 1])
-                        q = (pts.rest[near[j]] + plo[0] * m[j]) if np.isfinite(plo[0]) else prev[0][k]
-                    self._inside_geom[k] = bool(self._inside_rest_volume(q))
-            if not touching:
-                self._inside_geom[k] = False
-            self._touching[k] = touching
-            if self._inside_geom[k] or near.size == 0:
-                continue
-            out.append((near, -lo, np.full(len(near), k), un, m))
-        self.inside[:] = False
-        self.inside[self._geom_instrument[self._inside_geom]] = True
-        if not out:
-            return (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), np.zeros(0),
-                    np.zeros((0, 3)))
-        cand, req, cgeom, un, m = (np.concatenate(x) for x in zip(*out))
-        order = np.lexsort((-req, cand))
-        cand, req, cgeom, un, m = cand[order], req[order], cgeom[order], un[order], m[order]
-        first = np.r_[True, cand[1:] != cand[:-1]]
-        return cand[first], req[first], cgeom[first], un[first], m[first]
+        has_prev = self._has_prev
+        revision = getattr(self.organ, "targets_revision", None)
+        recompute = revision is None or revision != self._bounds_revision
+        self._bounds_revision = revision
+        cand, req, cgeom, un, m, held = self._kernels.detect(
+            self._geoms, self._kinds, self._geom_size, self._half_extents, data.geom_xpos,
+            data.geom_xmat, self.pos, self.rot, has_prev, self._ppos, self._pmat,
+            self._coarse_targets(), recompute, self._bounds, self._grid[0], self._grid[1],
+            self._grid[2], self._grid[3],
+            self._grid[4], self._grid[5], self._vp_indptr, self._vp_indices, self._t_corners,
+            self._t_weights, pts.rest, pts.normals, self._held_points, self._dir, self._dir_geom,
+            self._warm, self._touching, self._inside_geom, self._edge_max, CONTACT_MARGIN,
+            ONSET_TOLERANCE, self._rest_v, self._rest_f, self._mark, self._slot, self._stamp,
+            self._vbuf, self._pbuf, self._b_p, self._b_lo, self._b_un, self._b_m, self._b_g,
+            self._gpos, self._gmat, self._clear, self._clear_pose, CLEAR_MARGIN, self._geom_body)
+        # this step's poses are the next step's last poses
+        self._gpos, self._ppos = self._ppos, self._gpos
+        self._gmat, self._pmat = self._pmat, self._gmat
+        self._has_prev = True
+        self.held_contacts = int(held)
+        if self._inside_geom.any() or self.inside.any():
+            self.inside[:] = False
+            self.inside[self._geom_instrument[self._inside_geom]] = True
+        return cand, req, cgeom, un, m
 
-    def _new_directions(self, k, idx, idx_targets, gpos, gmat, prev):
-        """Directions towards geom ``k`` for points not yet in contact with it: minus its
-        outward normal closest to each target, at its last pose (else now, else the point's
-        rest normal)."""
-        kind, size = self._geom_type[k], self._geom_size[k]
-        d = np.full((len(idx), 3), np.nan)
-        if prev is not None:
-            d = _outward_normal_fast(kind, size, prev[0][k], prev[1][k], idx_targets)
-        bad = ~np.isfinite(d[:, 0])
-        if bad.any():
-            d[bad] = _outward_normal_fast(kind, size, gpos[k], gmat[k], idx_targets[bad])
-        bad = ~np.isfinite(d[:, 0])
-        m = -d
-        m[bad] = self.points.normals[idx[bad]]
-        return m
-
-    def _inside_rest_volume(self, point) -> bool:
-        """Whether a point (organ frame) is inside the organ's rest surface (winding number)."""
-        v = np.asarray(self.organ.surfaces.coarse.vertices, dtype=float) - point
-        f = np.asarray(self.organ.surfaces.coarse.faces)
-        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-        la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
-        num = np.einsum("ij,ij->i", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
-               + np.einsum("ij,ij->i", c, a) * lb)
-        winding = np.arctan2(num, den).sum() / (2 * np.pi)
-        return winding > 0.5
+    @property
+    def _prev_geom_pose(self):
+        """The geoms' poses in the organ frame at the last step, ``(pos (g, 3), mat (g, 3, 3))``,
+        or None before the first step."""
+        return (self._ppos, self._pmat) if self._has_prev else None
 
     def _grasped(self):
         """Grasped points, the body holding each, its position in that body's frame, and the
@@ -1474,13 +2025,26 @@ class OrganCoupling:
 
         A grasp holds the coarse vertices of the pressed faces rigidly in the grasper's root
         frame (ArtDefo: prescribed displacements, solved with the contacts); the jaws stop
-        closing where they took the tissue (their joint range is narrowed while grasping).
+        closing where they took the tissue (their joint range and their position servos'
+        control range are narrowed while grasping, :meth:`_narrow_jaw_ranges`).
+
+        The vertices are held at their current targets, those under the squeezed points and
+        under every point the jaws loaded at the last step: the targets are the BEM's answer
+        to the last step's loads, so holding them there with the other loads unchanged gives
+        back the same nodal forces (no jump at the capture; the grip then changes with the
+        grasper's motion only). A grasp ends when the jaws open :data:`GRASP_RELEASE_OPENING`
+        beyond their capture distance, or when a jaw servo is commanded open of its stop by
+        :data:`GRASP_RELEASE_COMMAND` (at once: the drive no longer squeezes); no grasp is
+        taken while a servo is commanded open (no regrip while the jaws open).
         """
         if not self.grasp_enabled:
             return
         kept = []
         for g in self.grasps:
-            if self._opening(data, g.instrument) <= g.opening + GRASP_RELEASE_OPENING:
+            opened = self._opening(data, g.instrument) > g.opening + GRASP_RELEASE_OPENING
+            commanded = any((float(data.ctrl[a]) - c) * slope > GRASP_RELEASE_COMMAND
+                            for a, _, _, c, slope in g.ctrl_stops)
+            if not (opened or commanded):
                 kept.append(g)
             else:
                 self._restore_stops(model, g)
@@ -1496,10 +2060,16 @@ class OrganCoupling:
             touched = set(body[squeezed].tolist())
             if not (ins.jaws[0] in touched and ins.jaws[1] in touched):
                 continue
+            if self._servo_opens(model, data, ins):         # opening: no grip (nor regrip)
+                continue
+            # the held vertices: those under the squeezed points and under every point the jaws
+            # loaded at the last step, so that all of the jaws' load moves onto the grasp
+            loaded = squeezed | ((self._geom_instrument[cgeom] == k) & np.isin(body, ins.jaws)
+                                 & np.isin(cand, self._warm))
             pts = self.points
-            corners = pts.corners[cand[squeezed]][pts.weights[cand[squeezed]] > 0]
+            corners = pts.corners[cand[loaded]][pts.weights[cand[loaded]] > 0]
             verts = np.unique(corners)
-            verts = verts[~self.C.held[verts]] if self._refined else np.unique(cand[squeezed])
+            verts = verts[~self.C.held[verts]] if self._refined else np.unique(cand[loaded])
             if verts.size == 0:
                 continue
             root = ins.root
@@ -1513,24 +2083,80 @@ class OrganCoupling:
     @staticmethod
     def _narrow_jaw_ranges(model, data, ins, grasp):
         """Jaws on one hinge or slide joint stop closing at their current position (the held
-        tissue): the joint's range is narrowed on the closing side until the release."""
+        tissue) until the release.
+
+        Two stops, both on the closing side (towards the lower end of the joint's range, 0:
+        closed): the joint's range is narrowed, and the control range of each position servo
+        on the joint (fixed gain, affine bias with position feedback) is narrowed to the
+        control that holds the jaw there. The joint limit alone is soft (MuJoCo's default
+        ``solref`` / ``solimp``): a servo commanded shut keeps pushing into it, and the jaw
+        creeps past the stop by a fraction of a mm to more than a mm at 10 ms steps, into the
+        tissue it holds (which is held in the grasper's root frame, not the jaw's). With the
+        servo's command clamped at the stop (MuJoCo clamps ``ctrl`` to ``ctrlrange``) the
+        drive holds the jaw there itself, at any timestep, and commanding it open of the stop
+        releases the grasp at once (:data:`GRASP_RELEASE_COMMAND`).
+        """
+        for j, stop, a, c, slope in OrganCoupling._jaw_servos(model, data, ins):
+            if a < 0:
+                lo, hi = (float(x) for x in model.jnt_range[j])
+                grasp.stops.append((j, (lo, hi)))
+                model.jnt_range[j] = (stop, hi)
+            else:
+                clo, chi = (float(x) for x in model.actuator_ctrlrange[a])
+                limited = bool(model.actuator_ctrllimited[a])
+                if not limited:
+                    clo, chi = -np.inf, np.inf
+                grasp.ctrl_stops.append((a, tuple(model.actuator_ctrlrange[a]), limited, c, slope))
+                model.actuator_ctrllimited[a] = 1
+                if slope > 0:                                  # closing lowers the command
+                    model.actuator_ctrlrange[a] = (min(max(c, clo), chi), chi)
+                else:
+                    model.actuator_ctrlrange[a] = (clo, max(min(c, chi), clo))
+
+    @staticmethod
+    def _jaw_servos(model, data, ins):
+        """The grasper's jaw joints (one limited slide or hinge per jaw body) at their current
+        position ``q`` (clipped to the range), each as ``(joint, q, -1, nan, nan)`` followed by
+        its position servos ``(joint, q, actuator, ctrl holding q, joint travel per ctrl)``."""
+        out = []
         for jaw in ins.jaws:
             if model.body_jntnum[jaw] != 1:
                 continue
             j = int(model.body_jntadr[jaw])
             if model.jnt_type[j] not in (2, 3) or not model.jnt_limited[j]:   # slide, hinge
                 continue
-            q = float(data.qpos[model.jnt_qposadr[j]])
             lo, hi = (float(x) for x in model.jnt_range[j])
-            grasp.stops.append((j, (lo, hi)))
-            # the jaws close towards the lower end of the range (0: closed)
-            model.jnt_range[j] = (min(max(q, lo), hi), hi)
+            q = min(max(float(data.qpos[model.jnt_qposadr[j]]), lo), hi)
+            out.append((j, q, -1, _NAN, _NAN))
+            for a in range(model.nu):
+                if model.actuator_trntype[a] != 0 or model.actuator_trnid[a, 0] != j:
+                    continue
+                gain, bias = model.actuator_gainprm[a], model.actuator_biasprm[a]
+                gear = float(model.actuator_gear[a, 0])
+                if (model.actuator_gaintype[a] != 0 or model.actuator_biastype[a] != 1
+                        or not gain[0] > 0 or not bias[1] < 0 or gear == 0.0):
+                    continue                                   # not a position servo
+                # the servo's equilibrium: gain c + b0 + b1 gear q = 0
+                c = -(bias[0] + bias[1] * gear * q) / gain[0]
+                out.append((j, q, a, c, -gain[0] / (bias[1] * gear)))
+        return out
+
+    @staticmethod
+    def _servo_opens(model, data, ins) -> bool:
+        """Whether a jaw's position servo is commanded open of the jaw's current position by
+        more than :data:`GRASP_RELEASE_COMMAND` (the drive does not squeeze: no capture)."""
+        return any((float(data.ctrl[a]) - c) * slope > GRASP_RELEASE_COMMAND
+                   for _, _, a, c, slope in OrganCoupling._jaw_servos(model, data, ins) if a >= 0)
 
     @staticmethod
     def _restore_stops(model, grasp):
         for j, rng in grasp.stops:
             model.jnt_range[j] = rng
+        for a, rng, limited, _, _ in grasp.ctrl_stops:
+            model.actuator_ctrlrange[a] = rng
+            model.actuator_ctrllimited[a] = int(limited)
         grasp.stops = []
+        grasp.ctrl_stops = []
 
     def _opening(self, data, k) -> float:
         """Distance (m) between the centres of a grasper's two jaws' contact geoms."""
@@ -1551,7 +2177,7 @@ class OrganCoupling:
         pts = self.points
         return np.einsum("pk,pkj->pj", pts.weights[ids], u[pts.corners[ids]])
 
-    def _apply_to_bodies(self, model, data, owners, f_pts, f_org, f_owner, K, dt):
+    def _apply_to_bodies(self, model, data, owners, f_pts, f_org, f_owner, K, dt, dynamic):
         """Linearly implicit contact wrenches on instrument bodies with dofs (``xfrc_applied``,
         force and torque about the body's centre of mass)."""
         import mujoco
@@ -1559,10 +2185,10 @@ class OrganCoupling:
         # remove last step's contribution (users may set their own xfrc_applied too)
         if self._applied_bodies.size:
             np.subtract.at(data.xfrc_applied, self._applied_bodies, self._applied)
-        self._applied_bodies, self._applied = np.zeros(0, np.int64), np.zeros((0, 6))
-        if not f_pts.size:
+            self._applied_bodies, self._applied = _EMPTY_INT, np.zeros((0, 6))
+        if not f_pts.size or not dynamic:
             return
-        dyn = np.flatnonzero([self._body_has_dofs.get(int(b), False) for b in owners])
+        dyn = np.flatnonzero(self._body_dofs[owners])
         if not dyn.size:
             return
         R = self.rot
@@ -1597,10 +2223,21 @@ class OrganCoupling:
         np.add.at(data.xfrc_applied, bodies, applied)
 
 
-def _box_distance(local, half):
-    """Distance (m) from points in a box's frame to the box (0 inside)."""
-    out = np.maximum(np.abs(local) - half, 0.0)
-    return np.sqrt(np.einsum("ij,ij->i", out, out))
+def _rest_grid(rest, edge):
+    """A uniform grid of rest points for the broadphase: ``(rest (n, 3), lower corner (3,),
+    cell size, cells per axis (3,), CSR start (cells + 1,), point ids by cell)``; cells about
+    twice the longest coarse edge (a few points per cell)."""
+    rest = np.ascontiguousarray(rest, dtype=float)
+    lo, hi = rest.min(axis=0), rest.max(axis=0)
+    h = max(2.0 * float(edge), float(np.max(hi - lo)) / 64.0, 1e-9)
+    dims = np.maximum(np.floor((hi - lo) / h).astype(np.int64) + 1, 1)
+    cell = np.floor((rest - lo) / h).astype(np.int64)
+    cell = np.minimum(cell, dims - 1)
+    flat = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(flat, kind="stable").astype(np.int64)
+    start = np.zeros(int(np.prod(dims)) + 1, np.int64)
+    np.add.at(start, flat + 1, 1)
+    return rest, lo, float(h), dims, np.cumsum(start), order
 
 
 def _half_extents(kind, size):
@@ -1614,16 +2251,6 @@ def _half_extents(kind, size):
     return np.asarray(size[:3], dtype=float)
 
 
-def _tangents(normals):
-    """Two unit tangents per normal: ``(g, 2, 3)``, orthonormal with the normal."""
-    n = np.asarray(normals, dtype=float).reshape(-1, 3)
-    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    t1 = np.cross(n, helper)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    t2 = np.cross(n, t1)
-    return np.stack([t1, t2], axis=1)
-
-
 def _has_dofs(model, body) -> bool:
     """Whether a body moves with any joint (its own or an ancestor's)."""
     b = int(body)
@@ -1632,19 +2259,3 @@ def _has_dofs(model, body) -> bool:
             return True
         b = int(model.body_parentid[b])
     return False
-
-
-def _place_particles(organ, particles, positions) -> None:
-    """Put contact particles on the instruments: position = their (contact) target, at rest.
-
-    Uses the organ's particle state arrays directly (see the note in the module's report: an
-    ``Organ.constrain_particles`` method would make this public).
-    """
-    x = getattr(organ, "_x", None)
-    v = getattr(organ, "_v", None)
-    if x is None or v is None:
-        return
-    x[particles] = positions
-    v[particles] = 0.0
-    if getattr(organ, "_settled", False):
-        organ._settled = False

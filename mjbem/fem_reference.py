@@ -50,10 +50,20 @@ Limits
 Convergence (``python -m mjbem.fem_reference``): see :func:`convergence_study` and the table
 above :data:`DEFAULT_REFINEMENT`.
 
+The BEM side (:func:`bem_vs_fem_error`)
+    The continuum problem holds exactly ``x <= x_clamp``. A BEM mesh must conform to the clamp
+    curve to solve that problem (the BEM holds vertices, hence whole triangles): on a plain
+    geodesic mesh the held region ends up to an edge short of the plane, which makes the BEM
+    6-7 % too soft (and erratically so under refinement). On a conforming uniform mesh the BEM
+    is too stiff instead, because linear elements resolve the clamp edge's singularity poorly
+    on a uniform mesh (6.7 % at 830 vertices, 4.4 % at 1248). ``surface(m, graded=True)``
+    conforms and is refined towards the clamp curve, as the FEM's surface is: 2.3 % at 746
+    vertices and 1.7 % at 1212 (nu = 0.3; see :data:`BEM_CLAMP_EDGE_RATIO`).
+
 Example
 -------
 >>> problem = ClampPatchProblem("organ")                                # doctest: +SKIP
->>> v, f = problem.surface(11)                                          # doctest: +SKIP
+>>> v, f = problem.surface(8, graded=True)                              # doctest: +SKIP
 >>> u = reference_displacement(problem, 1e5, 0.45, v)                   # doctest: +SKIP
 """
 
@@ -78,6 +88,8 @@ __all__ = [
     "convergence_study",
     "DEFAULT_REFINEMENT",
     "NU_MAX",
+    "BEM_CLAMP_EDGE_RATIO",
+    "BEM_GRADING",
 ]
 
 #: Clamp-edge refinement level of :func:`reference_displacement` by default: edges of 0.25 mm
@@ -120,6 +132,18 @@ _BISECT_SLACK = 1.4
 _ON_CURVE_TOL = 1e-10
 #: Smallest acceptable 2 area / longest edge^2 of a FEM surface triangle (equilateral: 0.87).
 _MIN_TRIANGLE_QUALITY = 0.05
+
+#: Graded BEM meshes (``ClampPatchProblem.surface(m, graded=True)``): edge length on the clamp
+#: curve as a fraction of the base mesh's mean edge, and its growth per unit distance from the
+#: clamp plane. Organ, nu = 0.3, relative L2 error against the FEM reference at the free vertices
+#: (``python -m mjbem.bench bem``), for base frequencies 4, 5, 6, 7, 8, 11:
+#: 415 vertices 4.2 %, 573: 2.9 %, 746: 2.3 %, 966: 1.9 %, 1212: 1.7 %, 2055: 1.2 % (order
+#: about 1.6 in the mesh size; 280: 6.0 %, 2395: 1.0 %). Uniform conforming meshes, too stiff:
+#: 830 vertices 6.7 %, 1248: 4.4 %, 1730: 3.5 %, 2604: 2.9 %. Uniform meshes held at whole
+#: vertices (not conforming), too soft: 812: 6.2 %, 1212: 6.8 %, 1692: 7.0 %, 2562: 3.6 %
+#: (erratic: the gap between the held vertices and the clamp plane decides).
+BEM_CLAMP_EDGE_RATIO = 0.3
+BEM_GRADING = 1.0
 
 #: Largest interior tetrahedron: a regular one whose edge is this times the base surface edge.
 _INTERIOR_SIZE = 1.0
@@ -194,14 +218,14 @@ class ClampPatchProblem:
 
     # -- geometry ------------------------------------------------------------------------------
 
-    def surface(self, frequency: int, *, conforming: bool = False
+    def surface(self, frequency: int, *, conforming: bool = False, graded: bool = False
                 ) -> tuple[np.ndarray, np.ndarray]:
         """Closed outward triangle mesh of the body at geodesic ``frequency`` (for the BEM).
 
         Parameters
         ----------
         frequency : int
-            Geodesic frequency (``10 m^2 + 2`` vertices).
+            Geodesic frequency (``10 m^2 + 2`` vertices; with ``graded``, that of the base mesh).
         conforming : bool
             Make the mesh conform to the clamp curve (:func:`_conform_to_clamp`: of each edge
             crossing the clamp plane the nearer endpoint is moved onto it, or the edge is split
@@ -209,13 +233,28 @@ class ClampPatchProblem:
             triangles inside the clamp. Without it, the held region of a vertex-defined clamp
             ends up to an edge length short of the plane, and the benchmark is sensitive to
             that: moving the clamp plane by 1 mm changes the displacement by 6.5 %.
+        graded : bool
+            Conforming, and refined towards the clamp curve (:func:`_graded_mesh`, as the FEM's
+            surface): the geodesic mesh of ``frequency`` mapped onto the body (mean edge
+            ``h0``), bisected to edges of :data:`BEM_CLAMP_EDGE_RATIO` ``h0`` on the clamp curve,
+            growing by :data:`BEM_GRADING` per unit distance from it up to ``h0``. The clamp
+            edge is a stress singularity (traction ~ r^(-1/2)) that linear elements resolve
+            poorly on a uniform mesh; see :data:`BEM_CLAMP_EDGE_RATIO` for the effect, and
+            :meth:`graded_frequency` for the frequency that gives a vertex count.
 
         Returns
         -------
         vertices : (n, 3) float
-            Points on the analytic surface (m); ``n = 10 m^2 + 2`` unless ``conforming``.
+            Points on the analytic surface (m); ``n = 10 m^2 + 2`` unless ``conforming`` or
+            ``graded``.
         faces : (f, 3) int
         """
+        if graded:
+            unit, faces = geodesic_sphere(frequency)
+            h0 = _mean_edge(self.surface_map(unit), faces)
+            vertices, faces, _ = _graded_mesh(self, frequency, BEM_CLAMP_EDGE_RATIO * h0,
+                                              BEM_GRADING)
+            return vertices, faces
         if self.shape == "sphere":
             vertices, faces = geodesic_sphere(frequency, 0.5 * self.size)
         else:
@@ -225,6 +264,20 @@ class ClampPatchProblem:
         unit = self._preimages(frequency, vertices)
         unit, faces = _conform_to_clamp(self, unit, faces)
         return self.surface_map(unit), faces
+
+    def graded_frequency(self, n_vertices: int) -> int:
+        """The base frequency whose ``surface(frequency, graded=True)`` has the vertex count
+        nearest ``n_vertices`` (for the organ: 3 -> 280, 6 -> 746, 8 -> 1212, 11 -> 2055)."""
+        if not n_vertices >= 12:
+            raise ValueError(f"need at least 12 vertices, got {n_vertices}")
+        best, best_gap = 1, np.inf
+        for frequency in range(1, 200):
+            n = len(self.surface(frequency, graded=True)[0])
+            if abs(n - n_vertices) < best_gap:
+                best, best_gap = frequency, abs(n - n_vertices)
+            if n >= n_vertices:
+                return best
+        return best
 
     def _preimages(self, frequency: int, vertices: np.ndarray) -> np.ndarray:
         """Unit-sphere points that :meth:`surface_map` takes to ``surface(frequency)``."""
@@ -497,10 +550,19 @@ def graded_surface(problem: ClampPatchProblem, refinement: int,
         The vertices' preimages on the unit sphere (``problem.surface_map(unit) == vertices``).
     """
     base_frequency = _BASE_FREQUENCY if base_frequency is None else int(base_frequency)
+    h_edge = _CLAMP_EDGE_SIZE * problem.size / 2.0 ** int(refinement)
+    return _graded_mesh(problem, base_frequency, h_edge, _GRADING)
+
+
+def _graded_mesh(problem: ClampPatchProblem, base_frequency: int, h_edge: float,
+                 grading: float):
+    """Geodesic mesh of frequency ``base_frequency``, conforming to the clamp curve, bisected
+    towards it to edges of ``h_edge`` (m) there, growing by ``grading`` per unit distance from
+    the clamp plane up to the base mesh's mean edge ``h0``. Returns ``(vertices, faces, unit)``
+    as :func:`graded_surface`."""
     unit, faces = geodesic_sphere(base_frequency)
     vertices = problem.surface_map(unit)
     h0 = _mean_edge(vertices, faces)
-    h_edge = _CLAMP_EDGE_SIZE * problem.size / 2.0 ** int(refinement)
     x_clamp = problem.x_clamp
     unit, faces = _conform_to_clamp(problem, unit, faces)
     vertices = problem.surface_map(unit)
@@ -509,7 +571,7 @@ def graded_surface(problem: ClampPatchProblem, refinement: int,
         x = tri[..., 0]
         straddles = (x.min(axis=1) < x_clamp) & (x.max(axis=1) > x_clamp)
         distance = np.where(straddles, 0.0, np.abs(x - x_clamp).min(axis=1))
-        target = np.minimum(h0, h_edge + _GRADING * distance)
+        target = np.minimum(h0, h_edge + grading * distance)
         longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
         marked = longest > _BISECT_SLACK * target
         if not marked.any():
@@ -1189,17 +1251,20 @@ def relative_l2(u, reference, mask=None) -> float:
 
 def bem_vs_fem_error(problem: ClampPatchProblem, frequency: int, young_modulus: float,
                      poisson_ratio: float, *, refinement: int = DEFAULT_REFINEMENT,
-                     extrapolate: bool = False, conforming: bool = False) -> float:
+                     extrapolate: bool = False, conforming: bool = False,
+                     graded: bool = False) -> float:
     """Relative L2 error of the BEM surface displacement against the FEM reference.
 
     The BEM (:func:`mjbem.bem.solve_mixed`) is solved on ``problem.surface(frequency,
-    conforming=conforming)`` with ``fixed = problem.clamped(vertices)``, ``u_fixed = 0`` and
-    ``t_free = problem.traction`` at the vertices; the error is ``|u_bem - u_fem| / |u_fem|``
-    over the free vertices.
+    conforming=conforming, graded=graded)`` with ``fixed = problem.clamped(vertices)``,
+    ``u_fixed = 0`` and ``t_free = problem.traction`` at the vertices; the error is
+    ``|u_bem - u_fem| / |u_fem|`` over the free vertices. The graded mesh solves the same
+    continuum problem as the FEM (the held region is exactly ``x <= x_clamp``) and resolves the
+    clamp edge; on a plain mesh the held region ends short of the clamp plane.
     """
     from mjbem import bem
 
-    vertices, faces = problem.surface(frequency, conforming=conforming)
+    vertices, faces = problem.surface(frequency, conforming=conforming, graded=graded)
     fixed = problem.clamped(vertices)
     u_bem, _ = bem.solve_mixed(vertices, faces, fixed, np.zeros_like(vertices),
                                problem.traction(vertices), young_modulus, poisson_ratio)

@@ -50,8 +50,17 @@ __all__ = [
     "MODELS_DIR",
 ]
 
-#: The repository's ``models/`` folder (next to the package in a source checkout).
-MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+def _models_dir() -> Path:
+    """The repository's ``models/`` folder in a source checkout (editable install), else the
+    copy installed with the package (``mjbem/_models/``, package data of a wheel)."""
+    source = Path(__file__).resolve().parents[1] / "models"
+    if (source / "scenes").is_dir():
+        return source
+    return Path(__file__).resolve().parent / "_models"
+
+
+#: Folder of the organ models, instruments and scenes (``models/`` of the repository).
+MODELS_DIR = _models_dir()
 
 _CM = 0.01
 _FORMAT_VERSION = 1
@@ -294,7 +303,7 @@ def synthetic_volume(name: str, spacing=None):
 
 
 def fixed_vertices(vertices, faces, rule) -> np.ndarray:
-    """Evaluate a geometric fixed-region rule on a mesh.
+    """Evaluate a geometric fixed-region rule on a mesh's vertices.
 
     Parameters
     ----------
@@ -303,15 +312,7 @@ def fixed_vertices(vertices, faces, rule) -> np.ndarray:
     faces : (f, 3) int
         Outward triangles (for the vertex normals: area-weighted face normals).
     rule : list of dict
-        Union of regions. Each region has a ``kind`` and its parameters (m):
-
-        - ``"ball"``: ``centre`` (3,), ``radius``: ``|x - centre| < radius``;
-        - ``"slab"``: ``point``, ``direction``, ``half_width``: ``|(x - point) . d| < half_width``;
-        - ``"halfspace"``: ``point``, ``direction``: ``(x - point) . d > 0``;
-        - ``"all"``: every vertex;
-
-        and optionally ``normal`` (3,) with ``min_cos``: only vertices whose outward unit normal
-        ``n`` has ``n . normal / |normal| > min_cos``. Other keys (``name``) are ignored.
+        See :func:`held_points`.
 
     Returns
     -------
@@ -320,7 +321,38 @@ def fixed_vertices(vertices, faces, rule) -> np.ndarray:
     """
     v = np.asarray(vertices, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
-    normals = _surfaces._vertex_normals(v, f)
+    return held_points(v, _surfaces._vertex_normals(v, f), rule)
+
+
+def held_points(points, normals, rule) -> np.ndarray:
+    """Evaluate a geometric fixed-region rule on surface points with their outward normals.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        Surface points (m) in the organ frame.
+    normals : (m, 3) float
+        Their outward unit normals (used by regions with a ``normal`` condition).
+    rule : list of dict
+        Union of regions. Each region has a ``kind`` and its parameters (m):
+
+        - ``"ball"``: ``centre`` (3,), ``radius``: ``|x - centre| < radius``;
+        - ``"slab"``: ``point``, ``direction``, ``half_width``: ``|(x - point) . d| < half_width``;
+        - ``"halfspace"``: ``point``, ``direction``: ``(x - point) . d > 0``;
+        - ``"all"``: every point;
+
+        and optionally ``normal`` (3,) with ``min_cos``: only points whose outward unit normal
+        ``n`` has ``n . normal / |normal| > min_cos``. Other keys (``name``) are ignored.
+
+    Returns
+    -------
+    (m,) bool
+        True on held points.
+    """
+    v = np.asarray(points, dtype=float)
+    normals = np.asarray(normals, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 3 or normals.shape != v.shape:
+        raise ValueError(f"points and normals must both be (m, 3); got {v.shape} and {normals.shape}")
     held = np.zeros(v.shape[0], dtype=bool)
     for region in rule:
         kind = region.get("kind")
@@ -528,7 +560,7 @@ vertices, listed in `organ.json` (`fixed.vertices`) and given there as a geometr
 
 
 def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: float = 1.0,
-         seed: int = 0, root=None) -> OrganModel:
+         seed: int = 0, root=None, conform_held: bool = False) -> OrganModel:
     """Read an organ model folder.
 
     Parameters
@@ -544,6 +576,11 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
         Particle sampling seed.
     root : path, optional
         Folder holding the organ folders; default :data:`MODELS_DIR`.
+    conform_held : bool
+        Replace the coarse mesh by one of about the same vertex count whose edges follow the
+        fixed region's boundary (:func:`mjbem.conform.conforming_mesh`), held = on the boundary
+        or inside by the fine surface's normals (seconds). Default False: the stored (or
+        rebuilt) mesh, held where the rule selects its vertices.
 
     Returns
     -------
@@ -570,6 +607,15 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
         surf = _surfaces.from_volume(mask, spacing, int(coarse_vertices), origin=origin,
                                      particle_density=particle_density, seed=seed)
         held = fixed_vertices(surf.coarse.vertices, surf.coarse.faces, meta["fixed"]["rule"])
+    if conform_held:
+        from .conform import conforming_mesh
+
+        fv = np.asarray(surf.fine.vertices, dtype=np.float64)
+        ff = np.asarray(surf.fine.faces, dtype=np.int64)
+        cv = np.asarray(surf.coarse.vertices, dtype=np.float64)
+        cv, cf, held = conforming_mesh(cv, np.asarray(surf.coarse.faces, dtype=np.int64), fv, ff,
+                                       meta["fixed"]["rule"], n_target=len(cv))
+        surf = _surfaces_from_arrays(fv, ff, cv, cf, particle_density, seed)
     surf = dataclasses.replace(surf, fixed=held)
     return OrganModel(name=meta["name"], surfaces=surf, fixed=held, material=dict(meta["material"]), meta=meta)
 

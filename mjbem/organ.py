@@ -19,6 +19,7 @@ Units: metres, seconds, newtons, kilograms; the material's ``stiffness`` (1/s^2)
 
 from __future__ import annotations
 
+import time
 import warnings
 from types import SimpleNamespace
 
@@ -226,6 +227,9 @@ class Organ:
         self._B_free = B[:, self._free].tocsr()
         self._B_free.sort_indices()
         self._B_free.data = self._B_free.data.astype(np.float64)
+        self._B_free.indices = self._B_free.indices.astype(np.int64)
+        self._B_free.indptr = self._B_free.indptr.astype(np.int64)
+        self._product = self._compiled_product()
         self.particle_masses = self._masses(particle_masses, material, B)
         self._render_map = self._check_render_map(render_map if render_map is not None else own_map, fine)
         self._fine_rest = None if fine is None else np.asarray(fine.vertices, dtype=float).copy()
@@ -237,6 +241,7 @@ class Organ:
         self._targets = positions.copy()
         self._load = np.zeros((n, 3))          # nodal forces on coarse vertices, before the mask
         self._touched: list[np.ndarray] = []   # vertex ids written since the last clear
+        self._touched_unique = True            # _touched is one sorted array of distinct ids
         self._fixed_force = np.zeros(3)        # part of the load taken by the support (N)
         self._free_force = np.zeros(3)         # part of the load carried elastically (N)
         self._felt = np.zeros((1, 3))          # the free load filtered by the spring dynamics
@@ -257,6 +262,11 @@ class Organ:
 
         self._x_view, self._v_view = _as_readonly(self._x), _as_readonly(self._v)
         self._targets_view = _as_readonly(self._targets)
+        self._revision = 0       # bumped whenever the particle positions change
+        self._targets_revision = 0   # ... and the particle targets
+        #: Seconds the last :meth:`step` spent on the ``targets`` (load -> mask -> BEM ->
+        #: particle targets; 0 when the load did not change) and on the ``springs``.
+        self.step_timings = {"targets": 0.0, "springs": 0.0}
 
     @classmethod
     def from_model(cls, model, material: Material | None = None, *, coarse_vertices=None,
@@ -339,6 +349,23 @@ class Organ:
             return None
         return self.compliance.masked(self.mask.matrix)
 
+    def _compiled_product(self):
+        """``(unit, position, 1/E)`` for the compiled target update when the operator a step
+        applies is a :class:`mjbem.bem.Compliance` (its float32 ``unit_operator`` over the free
+        vertices, this organ's free vertices), else None (the operator's own product)."""
+        op = self._response if self._response is not None else (
+            self.compliance if self.mask is None else None)
+        unit = getattr(op, "unit_operator", None)
+        free = getattr(op, "free", None)
+        if unit is None or free is None or not np.array_equal(np.asarray(free), self._free):
+            return None
+        unit = np.asarray(unit)
+        if unit.dtype != np.float32 or unit.shape != (3 * len(self._free), 3 * len(self._free)):
+            return None
+        position = np.full(self.n_vertices, -1, np.int64)
+        position[self._free] = np.arange(len(self._free))
+        return unit, position, 1.0 / float(op.young_modulus)
+
     def _default_mask(self, mask_scale):
         if mask_scale is None:
             return None
@@ -405,6 +432,7 @@ class Organ:
             self.compliance = self.compliance.with_young_modulus(material.young_modulus)
             if self._response is not None:
                 self._response = self._response.with_young_modulus(material.young_modulus)
+            self._product = self._compiled_product()
             self._dirty = True
             self._last_load = None  # same load, new targets
         if material.density != old.density and not self._masses_given:
@@ -538,14 +566,49 @@ class Organ:
             return
         np.add.at(self._load, idx, f)
         self._touched.append(idx)
+        self._touched_unique = False
         self._dirty = True
 
     def clear_forces(self) -> None:
         """Remove the whole load (the organ then recovers with its viscosity)."""
         if self._touched:
-            touched = np.concatenate(self._touched)
-            self._load[touched] = 0.0
+            for touched in self._touched:
+                self._load[touched] = 0.0
             self._touched = []
+            self._touched_unique = True
+            self._dirty = True
+
+    def set_load(self, vertices, forces) -> None:
+        """Replace the whole load by nodal forces on coarse vertices (N).
+
+        ``clear_forces()`` then ``apply_forces(forces, vertices=vertices)`` in one call, for
+        callers that hand the organ a new contact load every step (the MuJoCo coupling): the
+        vertices must be sorted and distinct, which spares the bookkeeping a general load needs.
+
+        Parameters
+        ----------
+        vertices : (k,) int
+            Coarse vertices, strictly increasing.
+        forces : (k, 3) float
+            Their forces (N), finite.
+        """
+        idx = np.asarray(vertices)
+        f = np.asarray(forces, dtype=float)
+        k = idx.shape[0] if idx.ndim == 1 else -1
+        if k < 0 or idx.dtype.kind not in "iu" or f.shape != (k, 3):
+            raise ValueError(f"set_load needs vertices (k,) integers and forces (k, 3); got "
+                             f"{idx.shape} {idx.dtype} and {f.shape}")
+        if k and (idx[0] < 0 or idx[-1] >= self.n_vertices or (k > 1 and np.any(idx[1:] <= idx[:-1]))):
+            raise ValueError(f"vertices must be strictly increasing in [0, {self.n_vertices})")
+        if not np.isfinite(f.sum()):
+            raise ValueError(f"forces must be finite; got {int((~np.isfinite(f)).any(axis=1).sum())} "
+                             "non-finite rows")
+        self.clear_forces()
+        if k:
+            idx = idx.astype(np.int64, copy=False)
+            self._load[idx] = f
+            self._touched = [idx]
+            self._touched_unique = True
             self._dirty = True
 
     @property
@@ -624,14 +687,22 @@ class Organ:
         """
         self._dirty = False
         if self._touched:
-            idx = np.unique(np.concatenate(self._touched))
-            self._touched = [idx]
+            if len(self._touched) == 1 and self._touched_unique:   # set_load: sorted, distinct
+                idx = self._touched[0]
+            else:
+                idx = np.unique(np.concatenate(self._touched))
+                self._touched = [idx]
+            self._touched_unique = True
             f = self._load[idx]
             held = self.fixed[idx]
-            self._fixed_force[:] = f[held].sum(axis=0)
-            idx, f = idx[~held], f[~held]
+            if held.any():
+                self._fixed_force[:] = f[held].sum(axis=0)
+                idx, f = idx[~held], f[~held]
+            else:
+                self._fixed_force[:] = 0.0
             nonzero = np.any(f != 0.0, axis=1)
-            idx, f = idx[nonzero], f[nonzero]
+            if not nonzero.all():
+                idx, f = idx[nonzero], f[nonzero]
         else:
             self._fixed_force[:] = 0.0
             idx, f = _NO_LOAD
@@ -644,6 +715,13 @@ class Organ:
         self._settled = False
         if idx.size == 0:
             self._targets[...] = self._rest
+            self._targets_revision += 1
+            return
+        if self._product is not None:               # compiled: rows of the unit operator,
+            unit, position, inv_e = self._product    # then the barycentric map, one pass
+            _targets_kernel()(unit, position, inv_e, idx, f, self._B_free.indptr,
+                              self._B_free.indices, self._B_free.data, self._rest, self._targets)
+            self._targets_revision += 1
             return
         if self._response is not None:
             u_free = self._response.free_displacement(idx, f).reshape(-1, 3)
@@ -659,14 +737,41 @@ class Organ:
 
     def _map_to_targets(self, u_free) -> None:
         """``targets = rest + B_free @ u_free`` without temporaries."""
+        self.targets_for(u_free, out=self._targets)
+        self._targets_revision += 1
+
+    def targets_for(self, free_displacements, out=None) -> np.ndarray:
+        """Particle targets for given displacements of the free coarse vertices.
+
+        ``rest + B_free u_free`` (the barycentric map restricted to the free vertices), without
+        temporaries.
+
+        Parameters
+        ----------
+        free_displacements : (n_free, 3) or (3 n_free,) float
+            Displacements of the free coarse vertices (m), in the order of ``~fixed``, as
+            :meth:`mjbem.bem.Compliance.free_displacement` returns them.
+        out : (p, 3) float64 array, optional
+            Where to write the result (a new array by default; never the organ's own state).
+
+        Returns
+        -------
+        (p, 3) float
+            Particle targets (m).
+        """
         B = self._B_free
+        u = np.ascontiguousarray(free_displacements, dtype=np.float64).reshape(-1, 3)
+        if u.shape[0] != B.shape[1]:
+            raise ValueError(f"free_displacements must be ({B.shape[1]}, 3); got {u.shape}")
+        if out is None:
+            out = np.empty_like(self._targets)
         if _csr_matvecs is None:  # pragma: no cover - private SciPy API moved
-            np.add(self._rest, B @ u_free, out=self._targets)
-            return
-        np.copyto(self._targets, self._rest)
-        u = np.ascontiguousarray(u_free, dtype=np.float64)
+            np.add(self._rest, B @ u, out=out)
+            return out
+        np.copyto(out, self._rest)
         _csr_matvecs(B.shape[0], B.shape[1], 3, B.indptr, B.indices, B.data, u.reshape(-1),
-                     self._targets.reshape(-1))
+                     out.reshape(-1))
+        return out
 
     def step(self, dt: float) -> None:
         """Advance the organ by ``dt`` seconds under its current load.
@@ -686,16 +791,23 @@ class Organ:
         self._time += dt
         if self.integrator == "rk2" and dt != self._checked_dt:
             self._check_rk2(dt)
+        t0 = time.perf_counter()
         if self._dirty:
             self._update_targets()
+        t1 = time.perf_counter()
+        timings = self.step_timings
+        timings["targets"] = t1 - t0
         if self._settled:
+            timings["springs"] = 0.0
             return
         self._springs.step(self._x, self._v, self._targets, dt, out=(self._x, self._v))
         free = self._free_force[None, :]
         self._filter.step(self._felt, self._felt_rate, free, dt, out=(self._felt, self._felt_rate))
         self._static_steps += 1
+        self._revision += 1
         if self.settle_tolerance > 0 and self._static_steps % SETTLE_CHECK_INTERVAL == 0:
             self._try_settle()
+        timings["springs"] = time.perf_counter() - t1
 
     def _check_rk2(self, dt: float) -> None:
         self._checked_dt = dt
@@ -715,6 +827,7 @@ class Organ:
             return
         if np.max(np.abs(self._x - self._targets)) > tol:
             return
+        self._revision += 1
         self._x[...] = self._targets
         self._v[...] = 0.0
         self._felt[0] = self._free_force
@@ -726,8 +839,11 @@ class Organ:
         load, zero reaction, time 0. The material is kept."""
         self._load[...] = 0.0
         self._touched = []
+        self._touched_unique = True
         self._x[...] = self._rest
         self._v[...] = 0.0
+        self._revision += 1
+        self._targets_revision += 1
         self._targets[...] = self._rest
         self._fixed_force[:] = 0.0
         self._free_force[:] = 0.0
@@ -744,6 +860,7 @@ class Organ:
         return OrganState(
             positions=self._x.copy(), velocities=self._v.copy(), targets=self._targets.copy(),
             load=self._load.copy(), touched=[t.copy() for t in self._touched],
+            touched_unique=self._touched_unique,
             fixed_force=self._fixed_force.copy(), free_force=self._free_force.copy(),
             felt=self._felt.copy(), felt_rate=self._felt_rate.copy(), time=self._time,
             dirty=self._dirty, settled=self._settled, static_steps=self._static_steps,
@@ -756,9 +873,12 @@ class Organ:
             raise ValueError("state belongs to an organ of another size")
         self._x[...] = state.positions
         self._v[...] = state.velocities
+        self._revision += 1
+        self._targets_revision += 1
         self._targets[...] = state.targets
         self._load[...] = state.load
         self._touched = [t.copy() for t in state.touched]
+        self._touched_unique = len(self._touched) <= 1 and getattr(state, "touched_unique", False)
         self._fixed_force[:] = state.fixed_force
         self._free_force[:] = state.free_force
         self._felt[...] = state.felt
@@ -813,9 +933,74 @@ class Organ:
         return self._targets_view
 
     @property
+    def revision(self) -> int:
+        """A counter that changes whenever the particle positions change (a step that moved
+        them, :meth:`place_particles`, :meth:`reset`, :meth:`set_state`): a consumer that
+        mirrors the surface (a collision surface, a render mesh) rewrites it only when this
+        differs from the value it last saw."""
+        return self._revision
+
+    @property
+    def targets_revision(self) -> int:
+        """Like :attr:`revision`, for the particle targets (:attr:`particle_targets`)."""
+        return self._targets_revision
+
+    @property
+    def response(self):
+        """The operator a step multiplies the load by: the compliance with the pressure mask
+        folded in (:meth:`mjbem.bem.Compliance.masked`; forces on held vertices go into the
+        support), the plain compliance when the organ has no mask, or None when a custom mask
+        cannot be folded in (no ``.matrix``). Shared, not copied; read it, do not modify it."""
+        if self._response is not None:
+            return self._response
+        return self.compliance if self.mask is None else None
+
+    @property
+    def springs(self) -> SpringLayer:
+        """The particles' spring-damper layer (:class:`mjbem.springs.SpringLayer`)."""
+        return self._springs
+
+    def place_particles(self, particles, positions) -> None:
+        """Put particles at given positions, at rest (zero velocity), and wake the organ.
+
+        For contacts that prescribe where the surface is (an instrument holding it): the
+        particles then follow their targets from there with the spring dynamics. Their targets
+        and the load are unchanged.
+
+        Parameters
+        ----------
+        particles : (k,) int
+            Distinct particle indices.
+        positions : (k, 3) float
+            Positions (m), finite.
+        """
+        idx = np.asarray(particles)
+        if idx.ndim != 1 or idx.dtype.kind not in "iu":
+            raise ValueError(f"particles must be (k,) integers; got {idx.shape} {idx.dtype}")
+        pos = np.asarray(positions, dtype=float)
+        if pos.shape != (idx.size, 3):
+            raise ValueError(f"positions must be ({idx.size}, 3) (m); got {pos.shape}")
+        if idx.size == 0:
+            return
+        lo, hi = idx.min(), idx.max()
+        if lo < 0 or hi >= self.n_particles:
+            raise ValueError(f"particles must lie in [0, {self.n_particles}); got {lo}..{hi}")
+        if not np.isfinite(pos.sum()):
+            raise ValueError("positions must be finite")
+        self._x[idx] = pos
+        self._v[idx] = 0.0
+        self._settled = False
+        self._revision += 1
+
+    @property
     def displacements(self) -> np.ndarray:
         """(p, 3) float: particle displacements from rest (m), a new array."""
         return self._x - self._rest
+
+    @property
+    def has_render_mesh(self) -> bool:
+        """Whether the organ has a render (fine) mesh and a particle -> render map."""
+        return self._render_map is not None and self._fine_rest is not None
 
     def render_vertices(self) -> np.ndarray:
         """Deformed render (fine) mesh vertices, computed now through the kernel map.
@@ -871,3 +1056,40 @@ class Organ:
     def mass(self) -> float:
         """Total particle mass (kg)."""
         return float(self.particle_masses.sum())
+
+
+_TARGETS_KERNEL = None
+
+
+def _targets_kernel():
+    """Compiled load -> particle targets: ``u = sum_r f_r / E * unit[3 position(v_r) + a]`` in
+    float32 (as :meth:`mjbem.bem.Compliance.free_displacement`, row by row, in the same order),
+    then ``targets = rest + B_free u`` (as ``Organ.targets_for``, in the same order)."""
+    global _TARGETS_KERNEL
+    if _TARGETS_KERNEL is None:
+        from numba import njit
+
+        @njit(cache=True)
+        def kernel(unit, position, inv_e, idx, f, indptr, indices, data, rest, targets):
+            m = unit.shape[1]
+            u = np.zeros(m, np.float32)
+            for r in range(idx.shape[0]):
+                p = position[idx[r]]
+                if p < 0:
+                    continue
+                for a in range(3):
+                    w = np.float32(f[r, a] * inv_e)
+                    row = unit[3 * p + a]
+                    for j in range(m):
+                        u[j] += w * row[j]
+            for i in range(rest.shape[0]):
+                t0, t1, t2 = rest[i, 0], rest[i, 1], rest[i, 2]
+                for q in range(indptr[i], indptr[i + 1]):
+                    c = indices[q]
+                    b = data[q]
+                    t0 += b * np.float64(u[3 * c])
+                    t1 += b * np.float64(u[3 * c + 1])
+                    t2 += b * np.float64(u[3 * c + 2])
+                targets[i, 0], targets[i, 1], targets[i, 2] = t0, t1, t2
+        _TARGETS_KERNEL = kernel
+    return _TARGETS_KERNEL

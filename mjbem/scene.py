@@ -46,12 +46,22 @@ Stepping
 the organs by one timestep (``mj_step1``, the organ coupling, ``mj_step2``). Users who step
 MuJoCo themselves call ``plugin.step()`` instead of ``mj_step``; the organ update needs the
 pose between the two halves of the step (to hand instruments with dofs their forces).
+
+``mj_step2`` integrates with Euler whatever the model's integrator is, except the implicit
+ones; for an RK4 model (``mjINT_RK4``) the step is ``mj_step1`` (the pose and velocities), the
+organ coupling on that state (its ``xfrc_applied``), then a full ``mj_step``: MuJoCo's RK4
+integrates the whole step with the coupling's applied wrenches held constant over its four
+stages (a zero-order hold, as for any user ``xfrc_applied``; the coupling's wrench is already
+linearly implicit over the step, so holding it does not lose its stability). The pose and
+velocity stages run twice per step for RK4 models.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import time
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -136,6 +146,10 @@ def parse_scene(spec):
     known = {"model", "pos", "quat", "euler", "instruments", "mask_scale", "coarse_vertices",
              "particle_density", "rgba", *_MATERIAL_KEYS}
     for text in spec.texts:
+        # an entry that came in through <attach prefix="P"> is named P + "mjbem:...": its body
+        # names carry the same prefix
+        cut = text.name.find(INSTRUMENT_PREFIX)
+        prefix = text.name[:cut] if cut > 0 else ""
         if text.name.startswith(ORGAN_PREFIX):
             name = text.name[len(ORGAN_PREFIX):]
             kv = _pairs(text.name, text.data)
@@ -166,16 +180,16 @@ def parse_scene(spec):
             if "rgba" in kv:
                 entry.rgba = _floats(text.name, "rgba", kv["rgba"], 4)
             organs.append(entry)
-        elif text.name.startswith(INSTRUMENT_PREFIX):
-            name = text.name[len(INSTRUMENT_PREFIX):]
+        elif cut >= 0:
+            name = text.name[cut + len(INSTRUMENT_PREFIX):]
             kv = _pairs(text.name, text.data)
             unknown = set(kv) - {"body", "jaws"}
             if unknown or "body" not in kv:
                 raise ValueError(f"{text.name}: needs body=..., optionally jaws=A B; got {sorted(kv)}")
-            jaws = tuple(kv["jaws"].split()) if "jaws" in kv else None
+            jaws = tuple(prefix + j for j in kv["jaws"].split()) if "jaws" in kv else None
             if jaws is not None and len(jaws) != 2:
                 raise ValueError(f"{text.name}: jaws must name two bodies, got {kv['jaws']!r}")
-            instruments[name] = InstrumentEntry(name=name, body=kv["body"], jaws=jaws)
+            instruments[name] = InstrumentEntry(name=name, body=prefix + kv["body"], jaws=jaws)
     return organs, instruments
 
 
@@ -239,9 +253,18 @@ class _OrganHandle:
         self.geom_id = geom_id
         self.sensors = sensors            # (total adr, {instrument: adr})
         self.rest_fine = rest_fine
-        self.render_version = -1          # version last uploaded
+        self.render_version = {}          # version in the model's mesh (key None)
+        self.uploaded = weakref.WeakKeyDictionary()   # GL context -> version uploaded to it
+        self.uploaded_by_id = {}
+        self.render_transform = None      # organ frame -> render geom frame (M, t)
+        self.normal_matrix = None         # render faces -> vertices incidence, built once
         self.version = 0                  # bumped when the particles move
-        self._last_x = None
+        self.synced_revision = None       # organ revision behind the flex
+        self.world_buffer = np.zeros((flex.n, 3))
+        self.flex_view = None
+        self.sensors_loaded = True        # whether the last sensor values written were nonzero
+        self.sensor_slots = [sensors[1].get(ins.name, -1) for ins in coupling.instruments]
+        self.timings = {"collision surface update": 0.0, "sensors": 0.0}
 
 
 class ScenePlugin:
@@ -257,8 +280,10 @@ class ScenePlugin:
         Per organ: ``.organ`` (:class:`mjbem.organ.Organ`), ``.coupling``
         (:class:`mjbem.coupling.OrganCoupling`), ``.flex`` (:class:`mjbem.collision.FlexSurface`).
     timings : dict
-        Seconds spent in the last :meth:`step`: ``mujoco`` (mj_step1 + mj_step2), ``organs``
-        (everything else).
+        Seconds spent in the last :meth:`step`: ``mujoco`` (mj_step1 + mj_step2; for RK4 models
+        mj_step1 + mj_step), ``organs``
+        (everything else). Per organ, ``organs[name].timings`` holds the ``collision surface
+        update`` and ``sensors`` parts, and ``organs[name].coupling.timings`` the rest.
     """
 
     def __init__(self, model, data, handles):
@@ -273,8 +298,6 @@ class ScenePlugin:
 
     def step(self, nstep: int = 1) -> None:
         """Advance MuJoCo and every organ by ``nstep`` timesteps."""
-        import time
-
         import mujoco
 
         m, d = self.model, self.data
@@ -286,7 +309,10 @@ class ScenePlugin:
             for h in self.organs.values():
                 h.coupling.step(m, d, dt)
             t2 = time.perf_counter()
-            mujoco.mj_step2(m, d)
+            if m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
+                mujoco.mj_step(m, d)       # mj_step2 would integrate RK4 models with Euler
+            else:
+                mujoco.mj_step2(m, d)
             t3 = time.perf_counter()
             for h in self.organs.values():
                 self._after_step(h)
@@ -295,31 +321,45 @@ class ScenePlugin:
 
     def _after_step(self, h) -> None:
         m, d = self.model, self.data
+        clock = time.perf_counter
+        t0 = clock()
         # MuJoCo contacts of other bodies with the collision surface load the organ next step.
-        idx, forces = h.flex.contact_loads(m, d)
-        h.coupling.set_external_forces(idx, forces)
+        if d.ncon or h.coupling._external is not None:
+            idx, forces = h.flex.contact_loads(m, d)
+            h.coupling.set_external_forces(idx, forces)
         self._sync_surface(h)
+        t1 = clock()
         self._write_sensors(h)
+        t2 = clock()
+        h.timings = {"collision surface update": t1 - t0, "sensors": t2 - t1}
 
     def _sync_surface(self, h, force=False) -> None:
-        """Rewrite the flex when the particles moved."""
-        x = h.organ.particle_positions
-        n = h.flex.n
-        if not force and h._last_x is not None and np.array_equal(h._last_x, x[:n]):
+        """Rewrite the flex when the particles moved (the organ's :attr:`~Organ.revision`)."""
+        revision = h.organ.revision
+        if not force and revision == h.synced_revision:
             return
-        h._last_x = x[:n].copy()
-        h.flex.update(self.model, h.coupling.to_world(x[:n]))
+        h.synced_revision = revision
+        if h.flex_view is None:        # the flex's vertices in the model (a view, kept)
+            h.flex_view = h.flex.vertices(self.model)
+        n = h.flex.n
+        c = h.coupling
+        np.matmul(h.organ.particle_positions[:n], c.rot.T, out=h.world_buffer)
+        np.add(h.world_buffer, c.pos, out=h.flex_view)
         h.version += 1
 
-    def _write_sensors(self, h) -> None:
+    def _write_sensors(self, h, force=False) -> None:
         total_adr, per = h.sensors
         forces = h.coupling.instrument_forces
+        loaded = bool(forces.any())
+        if not (force or loaded or h.sensors_loaded):
+            return                  # zero now and zero as last written: nothing to write
+        h.sensors_loaded = loaded
+        sd = self.data.sensordata
         if total_adr >= 0:
-            self.data.sensordata[total_adr : total_adr + 3] = forces.sum(axis=0)
-        for k, ins in enumerate(h.coupling.instruments):
-            adr = per.get(ins.name, -1)
+            sd[total_adr : total_adr + 3] = forces.sum(axis=0)
+        for k, adr in enumerate(h.sensor_slots):
             if adr >= 0:
-                self.data.sensordata[adr : adr + 3] = forces[k]
+                sd[adr : adr + 3] = forces[k]
 
     def reset(self, keyframe: int | None = None) -> None:
         """Reset MuJoCo (``mj_resetData`` or a keyframe) and every organ to rest, exactly."""
@@ -336,7 +376,7 @@ class ScenePlugin:
             self._sync_surface(h, force=True)
         mujoco.mj_forward(m, d)
         for h in self.organs.values():
-            self._write_sensors(h)
+            self._write_sensors(h, force=True)
 
     # -- queries ---------------------------------------------------------------------------------
 
@@ -358,51 +398,84 @@ class ScenePlugin:
 
     def update_render_mesh(self, renderer=None, context=None) -> bool:
         """Write the deformed render meshes into the model (and upload them to ``renderer``'s GL
-        context, or ``context``) when an organ moved since the last upload.
+        context, or ``context``) when an organ moved since the last update.
 
         Call before ``renderer.update_scene``. Costs nothing for organs that did not move; the
-        render mesh is never touched by :meth:`step`.
+        render mesh is never touched by :meth:`step`. Several renderers (GL contexts) may share
+        the model: the model's mesh is rewritten once per change, and each context gets the
+        upload it has not had yet (call once per renderer, or pass each ``context``).
 
         Returns
         -------
         bool
-            Whether any mesh was updated.
+            Whether any mesh was rewritten or uploaded.
         """
         import mujoco
 
         ctx = context if context is not None else getattr(renderer, "_mjr_context", None)
         changed = False
         for h in self.organs.values():
-            if h.mesh_id < 0 or h.render_version == h.version:
+            if h.mesh_id < 0:
                 continue
-            world = h.coupling.to_world(h.organ.render_vertices())
-            adr = int(self.model.mesh_vertadr[h.mesh_id])
-            n = int(self.model.mesh_vertnum[h.mesh_id])
-            R = self.data.geom_xmat[h.geom_id].reshape(3, 3)
-            local = (world - self.data.geom_xpos[h.geom_id]) @ R
-            self.model.mesh_vert[adr : adr + n] = local
-            _update_normals(self.model, h.mesh_id, local)
+            if h.render_version.get(None) != h.version:
+                self._write_render_mesh(h)
+                h.render_version[None] = h.version
+                changed = True
             if ctx is not None:
-                mujoco.mjr_uploadMesh(self.model, ctx, h.mesh_id)
-            h.render_version = h.version
-            changed = True
+                uploaded = h.uploaded
+                try:
+                    seen = uploaded.get(ctx)
+                except TypeError:                     # a context without weak references
+                    uploaded, ctx_key = h.uploaded_by_id, id(ctx)
+                    seen = uploaded.get(ctx_key)
+                else:
+                    ctx_key = ctx
+                if seen != h.version:
+                    mujoco.mjr_uploadMesh(self.model, ctx, h.mesh_id)
+                    uploaded[ctx_key] = h.version
+                    changed = True
         return changed
 
+    def _write_render_mesh(self, h) -> None:
+        """The organ's deformed render vertices and their normals, into the model's mesh
+        (in the mesh geom's frame: the compiler may have re-centred the mesh)."""
+        m = self.model
+        if h.render_transform is None:
+            # organ frame -> geom frame: world = x rot^T + pos; local = (world - gpos) Rg
+            Rg = self.data.geom_xmat[h.geom_id].reshape(3, 3)
+            c = h.coupling
+            h.render_transform = (c.rot.T @ Rg, (c.pos - self.data.geom_xpos[h.geom_id]) @ Rg)
+        M, t = h.render_transform
+        local = h.organ.render_vertices() @ M + t
+        adr = int(m.mesh_vertadr[h.mesh_id])
+        n = int(m.mesh_vertnum[h.mesh_id])
+        m.mesh_vert[adr : adr + n] = local
+        _update_normals(m, h.mesh_id, local, h)
 
-def _update_normals(model, mesh_id, vertices) -> None:
-    """Recompute per-vertex normals when the compiler stored one normal per vertex."""
+
+def _update_normals(model, mesh_id, vertices, cache=None) -> None:
+    """Recompute per-vertex normals (area-weighted face normals summed at their corners) when
+    the compiler stored one normal per vertex. The face -> vertex sum is a sparse product with
+    an incidence matrix built once (kept on ``cache``, an organ handle)."""
+    import scipy.sparse as sp
+
     nadr = int(model.mesh_normaladr[mesh_id])
     nnum = int(model.mesh_normalnum[mesh_id])
     if nnum != len(vertices):
         return
     fadr = int(model.mesh_faceadr[mesh_id])
     fnum = int(model.mesh_facenum[mesh_id])
-    faces = model.mesh_face[fadr : fadr + fnum]
-    tri = vertices[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    nrm = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(nrm, faces[:, k], cross)
+    S = getattr(cache, "normal_matrix", None)
+    if S is None:
+        faces = np.asarray(model.mesh_face[fadr : fadr + fnum], dtype=np.int64)
+        S = sp.csr_matrix((np.ones(3 * fnum), (faces.ravel(), np.repeat(np.arange(fnum), 3))),
+                          shape=(nnum, fnum))
+        S = (S, faces)
+        if cache is not None:
+            cache.normal_matrix = S
+    incidence, faces = S
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    nrm = incidence @ np.cross(b - a, c - a)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
     model.mesh_normal[nadr : nadr + nnum] = nrm
 
@@ -470,7 +543,7 @@ def load_scene(path, *, organs: dict | None = None):
                                 np.asarray(coarse.vertices) @ R.T + pos, np.asarray(coarse.faces),
                                 rgba=e.rgba)
         fine = getattr(organ.surfaces, "fine", None)
-        has_render = fine is not None and getattr(organ, "_render_map", None) is not None
+        has_render = fine is not None and getattr(organ, "has_render_mesh", False)
         body = spec.worldbody.add_body()
         body.name = f"mjbem_{e.name}"
         body.pos = list(pos)

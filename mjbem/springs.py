@@ -437,6 +437,11 @@ class SpringLayer:
                 raise ValueError(f"out must be two distinct arrays of shape {shape}")
             if ox is t or ov is t or ox is v or ov is x:
                 raise ValueError("out may alias (positions, velocities) in that order, not the targets")
+        if external_force is None and targets_end is None and isinstance(a11, float):
+            # the common step (constant targets, no external force, one set of rates): one
+            # compiled pass, the same arithmetic as below in the same order
+            _exact_kernel()(x, v, t, a11, a12, a21, a22, ox, ov)
+            return ox, ov
         e = self._buffer("e", shape)
         tmp = self._buffer("tmp", shape)
 
@@ -475,3 +480,25 @@ class SpringLayer:
         if targets_end is not None:
             np.add(ov, rate, out=ov)
         return ox, ov
+
+
+_EXACT_KERNEL = None
+
+
+def _exact_kernel():
+    """Compiled ``x - x_t <- a11 (x - x_t) + a12 v``, ``v <- a21 (x - x_t) + a22 v`` (targets
+    constant over the step), elementwise: ``ox``/``ov`` may be ``x``/``v`` themselves."""
+    global _EXACT_KERNEL
+    if _EXACT_KERNEL is None:
+        from numba import njit
+
+        @njit(cache=True)
+        def kernel(x, v, t, a11, a12, a21, a22, ox, ov):
+            for i in range(x.shape[0]):
+                for a in range(3):
+                    e = x[i, a] - t[i, a]
+                    w = v[i, a]
+                    ox[i, a] = (e * a11 + w * a12) + t[i, a]
+                    ov[i, a] = w * a22 + e * a21
+        _EXACT_KERNEL = kernel
+    return _EXACT_KERNEL

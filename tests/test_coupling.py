@@ -155,6 +155,32 @@ def test_compiled_geometry_matches_numpy(kind):
                                atol=1e-12)
 
 
+def test_compiled_winding_number_matches_numpy():
+    """The compiled inside test of the onset check (winding number of the rest surface) against
+    the same formula in NumPy, for points inside, outside and near the surface."""
+    from mjbem.coupling import _compiled_geometry
+
+    organ = organ_like_organ(frequency=5)
+    v = np.asarray(organ.surfaces.coarse.vertices)
+    f = np.asarray(organ.surfaces.coarse.faces, dtype=np.int64)
+    rng = np.random.default_rng(5)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    pts = rng.uniform(lo - 0.01, hi + 0.01, size=(60, 3))
+    winding = _compiled_geometry().winding
+    inside = 0
+    for q in pts:
+        a, b, c = (v[f[:, k]] - q for k in range(3))
+        la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+        num = np.einsum("ij,ij->i", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
+               + np.einsum("ij,ij->i", c, a) * lb)
+        ref = np.arctan2(num, den).sum() / (2 * np.pi)
+        got = winding(np.ascontiguousarray(v), f, *q)
+        assert abs(got - ref) < 1e-9, (q, got, ref)
+        inside += got > 0.5
+    assert 0 < inside < len(pts), "the sample must have points inside and outside"
+
+
 def test_masked_blocks_match_dense_operator():
     organ = organ_like_organ(frequency=5)
     s = organ.surfaces
@@ -515,6 +541,141 @@ def test_grasp_drags_the_surface_and_release_recovers():
     # overshoots little (damping ratio 0.47)
     assert heights[0] > 0.004 and t90 > 0.05 and heights.min() > -0.3 * heights[0], msg
     assert not warnings(data), warnings(data)
+
+
+#: Jaw creep past the grasp stop (m) allowed: the servo's command is clamped at the stop, so
+#: the jaw settles on it (measured 0.01-0.02 mm at 0.5-10 ms; the soft joint limit alone let it
+#: creep 0.84-1.43 mm, with a ~2 N squeeze into the tissue it holds).
+JAW_CREEP_MAX = 1e-4
+
+
+def _grasper_on_plate(dt, integrator="implicitfast"):
+    """The grasper of ``models/instruments`` with its jaws open (12.5 mm) around the free end
+    of a 6 mm plate (100 kPa); returns ``model, data, plugin, coupling``."""
+    import mujoco
+
+    from mjbem.scene import load_scene
+
+    organ = plate_organ(100e3)
+    file = Path(__file__).resolve().parents[1] / "models" / "instruments" / "grasper.xml"
+    xml = GRASPER.format(dt=dt, file=file).replace('"implicitfast"', f'"{integrator}"')
+    model, data, plugin = load_scene(mujoco.MjSpec.from_string(xml), organs={"organ": organ})
+    bottom = np.asarray(organ.surfaces.coarse.vertices)[:, 2].min()
+    data.mocap_pos[0] = [0.05 + 0.008, 0.0, bottom - 1e-4]    # jaws 12 mm over the flap's end
+    data.qpos[model.joint("grasper_jaw_a").qposadr[0]] = 0.0125
+    return model, data, plugin, plugin.organs["organ"].coupling
+
+
+@pytest.mark.parametrize("dt", (0.002, 0.01))
+def test_grasp_jaw_holds_its_stop_and_opening_releases_at_once(dt):
+    """Squeezed shut (servo target 9 mm, 3 mm inside the tissue), the moving jaw stops where it
+    captured the tissue and stays there while the grasper lifts; commanding it open releases
+    the grasp on that step, restores the jaw's joint and control ranges, and does not grasp
+    again while the jaws open."""
+    model, data, plugin, coupling = _grasper_on_plate(dt)
+    jaw = model.joint("grasper_jaw_a")
+    q = lambda: float(data.qpos[jaw.qposadr[0]])                     # noqa: E731
+    ranges = model.jnt_range[jaw.id].copy(), model.actuator_ctrlrange[0].copy()
+    data.ctrl[0] = 0.009
+    for _ in range(int(round(0.08 / dt))):
+        plugin.step()
+    assert coupling.grasps, f"nothing grasped (stats {coupling.stats})"
+    stop = float(model.jnt_range[jaw.id, 0])
+    assert model.actuator_ctrlrange[0, 0] == pytest.approx(stop, abs=1e-12)   # kp = -bias
+    lowest = q()
+    for k in range(int(round(0.14 / dt))):                           # lift 5 mm, hold
+        data.mocap_pos[0, 2] += 0.005 / max(1, int(round(0.1 / dt))) if k * dt < 0.1 else 0.0
+        plugin.step()
+        lowest = min(lowest, q())
+    msg = f"dt {dt}: jaw {1e3 * (stop - lowest):.3f} mm past its stop {1e3 * stop:.2f} mm"
+    print(msg)
+    assert coupling.grasps, msg
+    assert stop - lowest < JAW_CREEP_MAX, msg
+    data.ctrl[0] = 0.015                                             # open
+    plugin.step()
+    assert not coupling.grasps, f"{msg}; still grasping one step after the open command"
+    assert np.array_equal(model.jnt_range[jaw.id], ranges[0])
+    assert np.array_equal(model.actuator_ctrlrange[0], ranges[1])
+    for _ in range(int(round(0.05 / dt))):
+        plugin.step()
+        assert not coupling.grasps, "grasped again while the jaws open"
+    assert q() > stop, msg
+
+
+#: Capture continuity: the organ's load across the step a grasp captures, against the step
+#: before. Holding the captured vertices where the contacts left them, with the same other
+#: loads, reproduces the contact forces that put them there (linear BEM, the jaws' load moves
+#: onto the held vertices), so the load is continuous up to the jaws' motion over one step;
+#: measured ratios 1.000 (plate, 2 and 10 ms) and 1.000 (Retraction seed 3, where the load had
+#: jumped 2.1 -> 14.2 N when a point kept one jaw's push direction against the other jaw).
+CAPTURE_JUMP_MAX = 1.25
+CAPTURE_JUMP_FLOOR = 1e-3    # N: below this a jump is round-off on an unloaded organ
+
+
+@pytest.mark.parametrize("dt", (0.002, 0.01))
+def test_grasp_capture_does_not_jump_the_force(dt):
+    """Across the capture step, the squeeze (sum of the contact force magnitudes on the organ)
+    and the net force on the grasper change by at most ``CAPTURE_JUMP_MAX``."""
+    model, data, plugin, coupling = _grasper_on_plate(dt)
+    data.ctrl[0] = 0.009
+    squeeze, net = [0.0], [0.0]
+    for _ in range(int(round(0.08 / dt))):
+        plugin.step()
+        squeeze.append(float(np.linalg.norm(coupling.solution.forces, axis=1).sum()))
+        net.append(float(np.linalg.norm(coupling.instrument_forces[0])))
+        if coupling.grasps:
+            break
+    assert coupling.grasps, f"nothing grasped (stats {coupling.stats})"
+    msg = (f"dt {dt}: squeeze {squeeze[-2]:.4f} -> {squeeze[-1]:.4f} N, net {net[-2]:.4f} -> "
+           f"{net[-1]:.4f} N at the capture")
+    print(msg)
+    for before, at in ((squeeze[-2], squeeze[-1]), (net[-2], net[-1])):
+        assert at <= CAPTURE_JUMP_MAX * before + CAPTURE_JUMP_FLOOR, msg
+        assert at >= before / CAPTURE_JUMP_MAX - CAPTURE_JUMP_FLOOR, msg
+
+
+def test_retraction_seed_3_captures_without_a_force_spike():
+    """The scripted Retraction episode with seed 3 (the env run that found it): the liver's
+    force on the grasper never reaches the tear force up to well past the capture, and changes
+    by at most ``CAPTURE_JUMP_MAX`` over the MuJoCo step that captures. Before the fix a point
+    that one jaw pushed (direction frozen) was measured against the other jaw along that
+    direction, asked to move 14 mm through it, and the force jumped 2.1 -> 14.2 N."""
+    gym = pytest.importorskip("gymnasium")
+    import mjbem.envs  # noqa: F401  (registers the ids)
+    from mjbem.envs.policies import scripted_policy
+
+    env = gym.make("mjbem/Retraction-v0")
+    policy = scripted_policy("mjbem/Retraction-v0")
+    u = env.unwrapped
+    env.reset(seed=3)
+    coupling = u.plugin.organs["liver"].coupling
+    forces, captured = [], None
+    step = coupling.step
+
+    def recording(model, data, dt):
+        held = bool(coupling.grasps)
+        step(model, data, dt)
+        forces.append(float(np.linalg.norm(coupling.instrument_forces, axis=1).max()))
+        nonlocal captured
+        if captured is None and coupling.grasps and not held:
+            captured = len(forces) - 1
+
+    coupling.step = recording
+    try:
+        for _ in range(150):
+            _, _, terminated, truncated, _ = env.step(policy(env))
+            if terminated or truncated or (captured is not None and len(forces) > captured + 50):
+                break
+    finally:
+        del coupling.step
+        env.close()
+    assert captured is not None and captured > 0, "the scripted policy grasped nothing"
+    before, at = forces[captured - 1], forces[captured]
+    msg = (f"capture at MuJoCo step {captured}: {before:.3f} -> {at:.3f} N; largest force "
+           f"{max(forces):.3f} N (tear force {u.tear_force} N)")
+    print(msg)
+    assert max(forces) < u.tear_force, msg
+    assert at <= CAPTURE_JUMP_MAX * before + CAPTURE_JUMP_FLOOR, msg
 
 
 # --------------------------------------------------------------------------------------------

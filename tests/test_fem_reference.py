@@ -273,15 +273,73 @@ def test_reference_displacement_scales_with_modulus_and_caches(small_solution, t
     assert np.all(np.abs(u1[deep]) == 0.0)
 
 
-def test_bem_matches_fem_at_small_size(small_solution):
-    bem = pytest.importorskip("mjbem.bem")
-    if not hasattr(bem, "solve_mixed"):
-        pytest.skip("mjbem.bem.solve_mixed not available")
-    problem, sol = small_solution
-    vertices, faces = problem.surface(5)
+@pytest.fixture(scope="module")
+def graded_reference(tmp_path_factory):
+    """The organ benchmark, nu = 0.3, on a FEM mesh graded to 1 mm edges at the clamp curve
+    (base frequency 3, refinement 3: ~13k tetrahedra, ~5-20 s on 2 shared cores), in a private
+    cache. Measured 0.87 % (relative L2 at the free vertices of the graded 573-vertex BEM mesh)
+    from the default reference (refinement 5), on the stiff side like every coarser level."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MJBEM_CACHE_DIR", str(tmp_path_factory.mktemp("fem-cache-graded")))
+        problem = fr.ClampPatchProblem("organ")
+        yield problem, fr.fem_solution(problem, 0.3, 3, base_frequency=3)
+
+
+def _bem_error(problem, sol, vertices, faces, nu=0.3):
+    from mjbem import bem
+
     fixed = problem.clamped(vertices)
     u_bem, _ = bem.solve_mixed(vertices, faces, fixed, np.zeros_like(vertices),
-                               problem.traction(vertices), 1.0, 0.3)
-    u_fem = sol.displacement(vertices)
-    # 252 BEM vertices against a coarse FEM: a loose bound (the figures are in the benchmark).
-    assert fr.relative_l2(u_bem, u_fem, ~fixed) < 0.2
+                               problem.traction(vertices), 1.0, nu)
+    return fr.relative_l2(u_bem, sol.displacement(vertices), ~fixed)
+
+
+def test_bem_matches_fem_at_small_size(small_solution):
+    problem, sol = small_solution
+    vertices, faces = problem.surface(5)
+    # 252 BEM vertices held at whole vertices against a coarse FEM (5 % from the converged
+    # one): a loose bound (the figures are in the benchmark and the graded test below).
+    assert _bem_error(problem, sol, vertices, faces) < 0.2
+
+
+@pytest.mark.parametrize("shape", ["sphere", "organ"])
+def test_graded_bem_surface(shape):
+    trimesh = pytest.importorskip("trimesh")
+    problem = fr.ClampPatchProblem(shape)
+    vertices, faces = problem.surface(5, graded=True)
+    if shape == "organ":
+        assert len(vertices) == 573  # deterministic meshing; 252 before grading
+        assert problem.graded_frequency(812) == 6 and problem.graded_frequency(1212) == 8
+    else:
+        np.testing.assert_allclose(np.linalg.norm(vertices, axis=1), 0.05, rtol=1e-12)
+    with pytest.raises(ValueError, match="at least 12"):
+        problem.graded_frequency(5)
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+    # Conforming: the held region is a union of whole triangles ending on the clamp curve.
+    g = fr._clamp_side(problem, vertices)
+    edges, _ = fr._edges_of(faces)
+    assert not np.any(g[edges[:, 0]] * g[edges[:, 1]] < 0)
+    assert (g == 0).sum() > 20 and np.all(problem.clamped(vertices)[g == 0])
+    # Graded: edges at the clamp curve are about BEM_CLAMP_EDGE_RATIO of the base mesh's.
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    at_curve = (g[edges] == 0).all(axis=1)
+    far = np.abs(vertices[edges, 0] - problem.x_clamp).min(axis=1) > 0.03
+    ratio = length[at_curve].mean() / length[far].mean()
+    assert 0.5 * fr.BEM_CLAMP_EDGE_RATIO < ratio < 1.5 * fr.BEM_CLAMP_EDGE_RATIO
+
+
+def test_graded_bem_matches_fem(graded_reference):
+    # The graded, clamp-conforming BEM mesh solves the FEM's continuum problem and resolves the
+    # clamp-edge singularity. Against the default reference (refinement 5) it measured 2.9 %
+    # at 573 vertices (and 2.3 % at 746, 1.7 % at 1212: the benchmark); this coarser reference
+    # is 0.87 % from that one, so by the triangle inequality the error here is below 3.8 %
+    # (measured 2.1 %: both are too stiff, the BEM more).
+    problem, sol = graded_reference
+    graded = _bem_error(problem, sol, *problem.surface(5, graded=True))
+    assert graded < 0.038
+    # A uniform conforming mesh of about the same size (504 vertices) resolves the clamp edge
+    # poorly: measured 10.4 %, 5x the graded mesh's error (against the default reference it
+    # falls at order 1-2 in h: 6.7 % at 830 vertices, 4.4 % at 1248, 2.9 % at 2604).
+    uniform = _bem_error(problem, sol, *problem.surface(7, conforming=True))
+    assert uniform > 3 * graded

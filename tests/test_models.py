@@ -148,3 +148,71 @@ def test_unknown_organ_and_missing_folder(tmp_path):
         models.synthetic_volume("spleen")
     with pytest.raises(FileNotFoundError, match="python -m mjbem.models"):
         models.load("liver", root=tmp_path)
+
+
+def _tracked_files(root, folder):
+    """Files of ``folder`` that git tracks (what a clone has), relative to it; every file when
+    this is not a git checkout. Run-time litter (MuJoCo's log) is not shipped."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "ls-files", "--", folder], cwd=root, capture_output=True,
+                             text=True, check=True).stdout.split()
+        return [p[len(folder) + 1:] for p in out]
+    except (OSError, subprocess.CalledProcessError):
+        return [p.relative_to(root / folder).as_posix() for p in (root / folder).rglob("*")
+                if p.is_file() and p.name != "MUJOCO_LOG.TXT"]
+
+
+def test_every_shipped_model_file_is_package_data():
+    """A wheel (non-editable install) carries models/ as ``mjbem/_models``: every file there must
+    match one of pyproject's package-data patterns, or the installed package lacks it."""
+    import fnmatch
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    config = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert config["package-dir"]["mjbem._models"] == "models"
+    patterns = config["package-data"]["mjbem._models"]
+    shipped = _tracked_files(root, "models")
+    missed = [p for p in shipped
+              if not any(fnmatch.fnmatch(p, pat) and p.count("/") == pat.count("/") for pat in patterns)]
+    assert shipped and not missed, f"models/ files not installed by a wheel: {missed}"
+
+
+def test_models_dir_is_the_source_folder_in_a_checkout():
+    from pathlib import Path
+
+    assert models.MODELS_DIR == Path(__file__).resolve().parents[1] / "models"
+    assert (models.MODELS_DIR / "scenes" / "liver.xml").is_file()
+
+
+def test_held_points_matches_fixed_vertices_and_checks_shapes():
+    m = models.load("kidney")
+    from mjbem.surfaces import _vertex_normals
+
+    v, f = m.surfaces.coarse.vertices, m.surfaces.coarse.faces
+    held = models.held_points(v, _vertex_normals(v, f), m.meta["fixed"]["rule"])
+    assert np.array_equal(held, m.fixed)
+    with pytest.raises(ValueError, match=r"\(m, 3\)"):
+        models.held_points(v, v[:-1], m.meta["fixed"]["rule"])
+
+
+def test_load_conform_held():
+    # The conforming coarse mesh (mjbem.conform): about the stored vertex count (within the
+    # 8 % count tolerance of conforming_mesh, 10 % asserted), a valid surface, and a held set
+    # that contains the rule's vertices by the fine surface's normals.
+    from mjbem.meshcheck import check_surface
+    from mjbem.surfaces import _Projector
+
+    plain = models.load("kidney")
+    m = models.load("kidney", conform_held=True)
+    v, f = np.asarray(m.surfaces.coarse.vertices), np.asarray(m.surfaces.coarse.faces)
+    check_surface(v, f)
+    assert abs(len(v) - len(plain.surfaces.coarse.vertices)) <= 0.1 * len(plain.surfaces.coarse.vertices)
+    assert m.fixed.shape == (len(v),) and np.array_equal(m.surfaces.fixed, m.fixed)
+    fine = m.surfaces.fine
+    x, n = _Projector(np.asarray(fine.vertices), np.asarray(fine.faces)).project(v)
+    inside = models.held_points(x, n, m.meta["fixed"]["rule"])
+    assert np.all(m.fixed[inside]) and 0 < m.fixed.sum() < len(v)

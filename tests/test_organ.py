@@ -110,10 +110,10 @@ def static_displacement(organ, particle, force):
     w = organ._particle_bary[particle]
     idx, f = corners, w[:, None] * np.asarray(force, float)[None, :]
     keep = ~organ.fixed[idx]
-    if organ._response is not None:
+    if organ.mask is not None and organ.response is not None:
         # The organ applies the compliance with the mask folded in (test_masked_compliance
         # checks it against spreading first, to float32 rounding).
-        u = organ._response.displacement(f[keep], indices=idx[keep])
+        u = organ.response.displacement(f[keep], indices=idx[keep])
     else:
         idx, f = organ.mask.spread(idx[keep], f[keep])
         u = organ.compliance.displacement(f, indices=idx)
@@ -522,3 +522,32 @@ def test_rk2_warns_beyond_its_stability_limit(surfaces, compliance):
         organ.step(0.019)                       # omega dt = 1.9: fine, no warning
     with pytest.warns(RuntimeWarning, match="rk2 is unstable at dt = 0.021 s"):
         organ.step(0.021)
+
+
+def test_public_state_api(organ):
+    """``response``, ``targets_for``, ``place_particles`` and ``revision``: what the MuJoCo
+    coupling uses instead of the organ's private state."""
+    p = top_particle(organ)
+    organ.apply_forces([0, 0, -0.5], particles=p)
+    organ.step(1e-3)
+    idx, f = organ.load
+    u_free = organ.response.free_displacement(idx, f)
+    # the targets of a load are the response's free displacements mapped onto the particles
+    np.testing.assert_array_equal(organ.targets_for(u_free), organ.particle_targets)
+    organ.reset()
+    assert organ.at_rest
+    r0, t0 = organ.revision, organ.targets_revision
+    organ.step(1e-3)
+    assert organ.revision == r0, "a settled organ's particles do not move: same revision"
+    target = organ.rest_positions[[p]] + [0.0, 0.0, -1e-3]
+    organ.place_particles([p], target)
+    assert organ.revision != r0 and organ.targets_revision == t0
+    np.testing.assert_array_equal(organ.particle_positions[p], target[0])
+    assert not organ.at_rest, "placing particles wakes the organ"
+    assert np.all(organ.particle_velocities[p] == 0.0)
+    organ.step(1e-3)                        # it springs back towards its (rest) target
+    assert organ.particle_positions[p, 2] > target[0, 2]
+    with pytest.raises(ValueError):
+        organ.place_particles([organ.n_particles], target)
+    with pytest.raises(ValueError):
+        organ.place_particles([p], [[np.nan, 0.0, 0.0]])

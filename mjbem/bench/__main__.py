@@ -12,6 +12,9 @@ BENCHMARKS = {
     "dynamics": "mjbem.bench.dynamics",
     "plugin": "mjbem.bench.plugin",
     "envs": "mjbem.bench.envs",
+    "flex": "mjbem.bench.flex",
+    "hardcases": "mjbem.bench.hardcases",
+    "report": "mjbem.bench.report",
 }
 
 

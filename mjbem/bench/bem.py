@@ -5,6 +5,13 @@ operator size, assembly and solve time, the runtime product for 1, 10 and 50 loa
 (and what streaming the bytes it reads costs on this machine), the manufactured-solution error
 (Kelvin's point force one body length away) and, where scikit-fem and tetgen are installed, the
 error against the fine FEM reference of the clamped body with a patch load.
+
+The FEM column is solved on the benchmark's own BEM mesh of about the row's vertex count:
+``ClampPatchProblem.surface(m, graded=True)``, which conforms to the clamp curve (so the BEM
+holds exactly the region the FEM holds) and is refined towards it (the clamp edge is a stress
+singularity). On the row's uniform mesh held at whole vertices, the held region ends up to an
+edge short of the clamp plane and the error stays at 6-7 % (see
+``mjbem.fem_reference.BEM_CLAMP_EDGE_RATIO``).
 """
 
 from __future__ import annotations
@@ -22,6 +29,9 @@ from ..verification import kelvin_problem
 FREQUENCIES = (5, 9, 11, 16)
 QUICK_FREQUENCIES = (5,)
 LOADED = (1, 10, 50)
+#: Poisson ratios of the FEM column (the pure-displacement FEM reference is limited to
+#: nu < 0.4999; at 0.49 its level-4 -> 5 change is 2.7e-3, against 1.9e-3 at 0.3).
+FEM_POISSON_RATIOS = (0.3, 0.45, 0.49)
 YOUNG_MODULUS = 1.0e5
 POISSON_RATIO = 0.45
 KELVIN_SOURCE = np.array([0.02, 0.03, 0.125])
@@ -47,7 +57,7 @@ def product_times(compliance, rng):
     """Median seconds of the runtime product for each count of loaded vertices, and of
     streaming the same number of operator bytes (a contiguous sum over as many rows)."""
     out = []
-    unit = compliance._unit
+    unit = compliance.unit_operator
     for k in LOADED:
         idx = rng.choice(compliance.free, k, replace=False)
         forces = rng.normal(size=(k, 3))
@@ -65,12 +75,21 @@ def kelvin_error(vertices, faces, fixed, nu):
     return np.linalg.norm(u[~fixed] - u_exact[~fixed]) / np.linalg.norm(u_exact[~fixed])
 
 
-def fem_error(frequency, nu):
+def fem_error(n_vertices, nu):
+    """``(vertices, error)``: the BEM-vs-FEM error of the clamped patch-load benchmark on the
+    graded clamp-conforming mesh with the vertex count nearest ``n_vertices``; NaN without the
+    FEM's optional dependencies."""
     try:
         from ..fem_reference import ClampPatchProblem, bem_vs_fem_error
+
+        import skfem  # noqa: F401
+        import tetgen  # noqa: F401
     except ImportError:
-        return float("nan")
-    return bem_vs_fem_error(ClampPatchProblem(shape="organ"), frequency, YOUNG_MODULUS, nu)
+        return n_vertices, float("nan")
+    problem = ClampPatchProblem(shape="organ")
+    frequency = problem.graded_frequency(n_vertices)
+    n = len(problem.surface(frequency, graded=True)[0])
+    return n, bem_vs_fem_error(problem, frequency, YOUNG_MODULUS, nu, graded=True)
 
 
 def main(args) -> int:
@@ -89,7 +108,8 @@ def main(args) -> int:
         timing = compliance.timings
         products = product_times(compliance, rng)
         errors = {nu: kelvin_error(vertices, faces, fixed, nu) for nu in args.nu}
-        fem = {} if (args.quick or args.no_fem) else {nu: fem_error(m, nu) for nu in (0.3, 0.45)}
+        fem = {} if (args.quick or args.no_fem) else {nu: fem_error(len(vertices), nu)
+                                                       for nu in FEM_POISSON_RATIOS}
         rows.append((len(vertices), compliance.nbytes / 1e6, timing, products, errors, fem))
         print_row(rows[-1])
     print()
@@ -109,4 +129,6 @@ def print_row(row) -> None:
     print(f"  runtime product  {product}")
     print("  manufactured error  " + "  ".join(f"nu={nu:g}: {e:.2e}" for nu, e in errors.items()))
     if fem:
-        print("  FEM reference error  " + "  ".join(f"nu={nu:g}: {e:.2%}" for nu, e in fem.items()))
+        n_fem = next(iter(fem.values()))[0]
+        print(f"  FEM reference error (patch load, graded clamp-conforming mesh, {n_fem} vertices)"
+              + "  " + "  ".join(f"nu={nu:g}: {e:.2%}" for nu, (_, e) in fem.items()))

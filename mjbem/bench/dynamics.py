@@ -49,9 +49,12 @@ def main(args) -> int:
     corners = organ.surfaces.coarse.faces[organ.surfaces.particles.face[picks]]
     nodal = np.repeat(force[None] / 3, 3, axis=0)
     spread = [organ.mask.spread(c, nodal) for c in corners[:64]]
-    springs = organ._springs
-    x, v, targets = organ._x.copy(), organ._v.copy(), organ._targets.copy()
-    u_free = organ._response.free_displacement(corners[0], nodal).reshape(-1, 3)
+    springs = organ.springs
+    x, v = organ.particle_positions.copy(), organ.particle_velocities.copy()
+    targets = organ.particle_targets.copy()
+    response = organ.response
+    u_free = response.free_displacement(corners[0], nodal).reshape(-1, 3)
+    out = np.empty_like(targets)
 
     def cycling(fn):
         def call():
@@ -62,9 +65,9 @@ def main(args) -> int:
     step()  # warm up
     total = median_time(step, repeats)
     mask = median_time(cycling(lambda i: organ.mask.spread(corners[i], nodal)), repeats)
-    product = median_time(cycling(lambda i: organ._response.free_displacement(corners[i], nodal)), repeats)
+    product = median_time(cycling(lambda i: response.free_displacement(corners[i], nodal)), repeats)
     unmasked = median_time(cycling(lambda i: organ.compliance.free_displacement(*spread[i % 64])), repeats)
-    to_particles = median_time(lambda: organ._map_to_targets(u_free), repeats)
+    to_particles = median_time(lambda: organ.targets_for(u_free, out=out), repeats)
     spring = median_time(lambda: springs.step(x, v, targets, DT, out=(x, v)), repeats)
     render = median_time(organ.render_vertices, max(20, repeats // 20))
     organ.reset()

@@ -181,8 +181,8 @@ def _bench_env(env_id: str):
             """Read every page of the organs' compliance operators once; returns bytes read."""
             total = 0
             for h in self.env.unwrapped.plugin.organs.values():
-                for op in {id(o): o for o in (h.organ.compliance, h.organ._response) if o is not None}.values():
-                    unit = op._unit
+                for op in {id(o): o for o in (h.organ.compliance, h.organ.response) if o is not None}.values():
+                    unit = op.unit_operator
                     float(np.asarray(unit).reshape(-1)[:: max(1, 1024 // unit.itemsize)].sum())
                     total += unit.nbytes
             return total

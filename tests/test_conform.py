@@ -1,0 +1,123 @@
+"""Conforming, graded BEM meshes (mjbem.conform) on a sphere with analytic held regions.
+
+The body is a unit-radius-scaled icosphere (trimesh, 5 subdivisions: 10242 vertices, edges of
+~1.2 % of the radius), its "fine surface". Held: the cap ``x > 0.3 R``, exact area
+``2 pi R^2 (1 - 0.3)`` on the sphere (the polyhedron's is smaller by its chord error, ~1e-4).
+
+Tolerances, and why:
+- Vertices placed on the curve are found by 30 bisection steps along an edge (2^-30 of it) and
+  then projected onto the fine polyhedron, which moves them by at most its chord error
+  (~5e-5 R): asserted within 1e-4 R of the plane.
+- Held area: a conforming mesh's held triangles cover the cap up to the chord error of the
+  coarse triangles along the curve (second order); a vertex-held mesh misses a strip up to half
+  an edge wide (first order). Asserted: conforming within 3 % and 4x closer than vertex-held.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mjbem import conform
+from mjbem.meshcheck import check_surface
+from mjbem.models import held_points
+
+trimesh = pytest.importorskip("trimesh")
+
+R = 0.05
+CAP = [{"kind": "halfspace", "point": [0.3 * R, 0.0, 0.0], "direction": [1.0, 0.0, 0.0]}]
+CAP_AREA = 2.0 * np.pi * R**2 * (1.0 - 0.3)
+
+
+@pytest.fixture(scope="module")
+def fine():
+    s = trimesh.creation.icosphere(subdivisions=5, radius=R)
+    return np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
+
+
+@pytest.fixture(scope="module")
+def coarse():
+    s = trimesh.creation.icosphere(subdivisions=3, radius=R)  # 642 vertices
+    return np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
+
+
+def _normals(v, f):
+    from mjbem.surfaces import _vertex_normals
+
+    n = _vertex_normals(v, f)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _held_area(v, f, fixed):
+    tri = v[f[fixed[f].all(axis=1)]]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+
+
+def test_level_set_sign_is_the_rule():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2000, 3)) * 0.03
+    n = rng.normal(size=(2000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    rule = [{"kind": "ball", "centre": [0.01, 0, 0], "radius": 0.02, "normal": [0, 0, 1], "min_cos": 0.2},
+            {"kind": "slab", "point": [0, 0, 0], "direction": [0, 1, 0], "half_width": 0.005},
+            {"kind": "halfspace", "point": [0, 0, 0.02], "direction": [0, 0, 1],
+             "normal": [0, 0, 1], "min_cos": 0.5}]
+    np.testing.assert_array_equal(conform.level_set(x, n, rule) < 0, held_points(x, n, rule))
+    with pytest.raises(ValueError, match="kind"):
+        conform.level_set(x, n, [{"kind": "cone"}])
+
+
+def test_conforming_mesh_follows_the_cap(fine, coarse):
+    fv, ff = fine
+    # Graded as on the clamped benchmark: boundary edges 0.3 h0, growing by 1 per unit distance.
+    v, f, fixed = conform.conforming_mesh(*coarse, fv, ff, CAP, edge_ratio=0.3, grading=1.0)
+    check_surface(v, f)  # closed, manifold, outward, no degenerate triangle
+    assert conform._min_angle_deg(v, f) > 10.0
+    x = v[:, 0] - 0.3 * R
+    # Every edge has its ends on one side, or one end on the curve.
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    on = fixed & (x < 1e-4 * R)  # held vertices not strictly inside are on the curve
+    assert np.all(np.abs(x[on]) < 1e-4 * R)
+    s = np.where(on, 0, np.sign(x))
+    assert not np.any(s[edges[:, 0]] * s[edges[:, 1]] < 0)
+    assert on.sum() > 20
+    # Held = the cap exactly (on the curve or inside).
+    np.testing.assert_array_equal(fixed, on | (x > 0))
+    # Graded: the edges along the curve are well below the base mesh's (0.3 h0, bisection
+    # stops within a factor 1.4).
+    h0 = conform._mean_edge(*coarse)
+    e = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    at_curve = on[edges[:, 0]] & on[edges[:, 1]]
+    assert np.median(e[at_curve]) < 0.6 * h0
+
+
+def test_held_area_converges_faster_than_vertex_held(fine):
+    fv, ff = fine
+    errors = {}
+    for sub in (2, 3):
+        s = trimesh.creation.icosphere(subdivisions=sub, radius=R)
+        cv, cf = np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
+        v, f, fixed = conform.conforming_mesh(cv, cf, fv, ff, CAP)
+        plain = held_points(cv, _normals(cv, cf), CAP)
+        errors[sub] = (abs(_held_area(v, f, fixed) / CAP_AREA - 1),
+                       abs(_held_area(cv, cf, plain) / CAP_AREA - 1))
+    for sub, (conf, plain) in errors.items():
+        assert conf < 0.03 and conf < 0.25 * plain, (sub, conf, plain)
+    assert errors[3][0] < errors[2][0]
+
+
+def test_n_target_and_normal_condition(fine, coarse):
+    fv, ff = fine
+    # Cap by the normal only: n . x > 0.7 (a cone of 45.6 degrees about +x).
+    rule = [{"kind": "all", "normal": [1.0, 0.0, 0.0], "min_cos": 0.7}]
+    v, f, fixed = conform.conforming_mesh(*coarse, fv, ff, rule, n_target=600)
+    check_surface(v, f)
+    assert abs(len(v) - 600) < 0.1 * 600
+    # On the sphere the normal condition is the plane x = 0.7 R.
+    x = v[:, 0] / R - 0.7
+    on = fixed & (x < 1e-3)
+    assert on.sum() > 10 and np.all(np.abs(x[on]) < 2e-3)  # interpolated normals: ~1e-3
+    with pytest.raises(ValueError, match="n_target"):
+        conform.conforming_mesh(*coarse, fv, ff, rule, n_target=5)
+    with pytest.raises(ValueError, match="edge_ratio"):
+        conform.conforming_mesh(*coarse, fv, ff, rule, edge_ratio=0.0)

@@ -1,0 +1,136 @@
+"""The organ benchmark (mjbem.fem_organ): the problem's definition and its FEM reference.
+
+Tolerances, and why:
+- The held set of the stored coarse mesh is the model's own (same rule, same normals): exact.
+- Nodal forces: their sum is the 7-point integral of the traction over the loaded faces, which
+  on the fine surface (1-2 mm edges, Gaussian width 20 mm) matches a 4x finer quadrature to
+  1e-6 relative; the 1200-vertex coarse surface, a different polyhedron, to 2 %.
+- The quick FEM reference (levels 0 and 1: uniform 600- and 1000-vertex FEM surfaces, no grading)
+  is finite and converging: the change between them is below 8 % (measured 6.0 % on the kidney,
+  1.3 % on the liver, at the stored coarse vertices), and the
+  graded default level is within ~0.3 % of a much finer solution (docstring of
+  mjbem.fem_organ.reference_displacement).
+- BEM at ~800 coarse vertices of the kidney against the quick reference (level 1), on the
+  conforming mesh (``coarse_surface(800)``, mjbem.conform: edges follow the held region's
+  boundary, held = on it or inside by the fine surface's normals, as the FEM decides): measured
+  7.0 % (6.3 % against the default level 2; 3.3-4.1 % at 1200 vertices). On the plain
+  vertex-held mesh (``conforming=False``) it is 12.5 % (12.2 %): there the held region's edge
+  lies up to half an edge from the true boundary, and the kidney's posterior rule (normal within
+  26 degrees of -z on a nearly flat surface) is very sensitive to the coarse normals. Asserted:
+  below 9 % (the level-1 reference itself is ~6 % from level 2 on the kidney; the margin covers
+  that and platform round-off in the remesher).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("skfem")
+pytest.importorskip("tetgen")
+
+from mjbem import fem_organ as fo  # noqa: E402
+from mjbem.fem_reference import relative_l2  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def kidney():
+    return fo.OrganPatchProblem("kidney")
+
+
+@pytest.fixture(scope="module")
+def private_cache(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MJBEM_CACHE_DIR", str(tmp_path_factory.mktemp("organ-fem-cache")))
+        yield
+
+
+@pytest.fixture(scope="module")
+def quick_solutions(kidney, private_cache):
+    return {level: fo.fem_solution(kidney, 0.3, level) for level in (0, 1)}
+
+
+@pytest.mark.parametrize("organ", ["liver", "kidney"])
+def test_held_set_is_the_models(organ):
+    problem = fo.OrganPatchProblem(organ)
+    _, _, fixed = problem.coarse_surface(conforming=False)
+    stored = np.zeros(len(fixed), dtype=bool)
+    stored[np.asarray(problem.model.meta["fixed"]["vertices"])] = True
+    np.testing.assert_array_equal(fixed, stored)
+    assert 0 < fixed.sum() < len(fixed)
+
+
+def _refined_resultant(problem, vertices, faces):
+    """Integral of the traction over a surface, each triangle split into 4 (7-point rule each)."""
+    tri = vertices[faces]
+    m = 0.5 * (tri + np.roll(tri, -1, axis=1))  # mid-points of sides 01, 12, 20
+    sub = [np.stack([tri[:, 0], m[:, 0], m[:, 2]], 1), np.stack([m[:, 0], tri[:, 1], m[:, 1]], 1),
+           np.stack([m[:, 2], m[:, 1], tri[:, 2]], 1), np.stack([m[:, 0], m[:, 1], m[:, 2]], 1)]
+    total = np.zeros(3)
+    for t in sub:
+        area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+        points = np.einsum("qa,fak->fqk", fo._TRI_BARY, t)
+        total += np.einsum("fqk,q,f->k", problem.traction(points), fo._TRI_W, area)
+    return total
+
+
+def test_nodal_forces_integrate_the_traction(kidney):
+    v, f = kidney.fine_surface()
+    none = np.zeros(len(v), dtype=bool)
+    forces = kidney.nodal_forces(v, f, none)
+    resultant = _refined_resultant(kidney, v, f)
+    np.testing.assert_allclose(forces.sum(axis=0), resultant, rtol=0,
+                               atol=1e-6 * np.linalg.norm(resultant))
+    # A patch of peak p0 and width w on a gently curved surface: close to p0 pi w^2 d.
+    flat = kidney.p0 * np.pi * kidney.width**2 * kidney.direction
+    assert 0.5 < np.linalg.norm(resultant) / np.linalg.norm(flat) < 1.2
+    # The coarse mesh's forces approximate the same resultant.
+    cv, cf, fixed = kidney.coarse_surface()
+    coarse = kidney.nodal_forces(cv, cf, np.zeros(len(cv), dtype=bool)).sum(axis=0)
+    assert np.linalg.norm(coarse - resultant) < 0.02 * np.linalg.norm(resultant)
+    # Held rows carry nothing; the rest is the load on the faces not entirely held.
+    held_forces = kidney.nodal_forces(cv, cf, fixed)
+    assert np.all(held_forces[fixed] == 0) and np.any(held_forces[~fixed] != 0)
+
+
+def test_quick_reference_is_finite_and_converging(kidney, quick_solutions):
+    cv, cf, fixed = kidney.coarse_surface()
+    u0, u1 = (quick_solutions[k].displacement(cv) for k in (0, 1))
+    assert np.all(np.isfinite(u0)) and np.all(np.isfinite(u1))
+    assert np.linalg.norm(u1[~fixed]) > 0
+    change = relative_l2(u0, u1, ~fixed)
+    assert change < 0.08, change
+    # The coarse vertices lie on the FEM surface to within a fraction of a millimetre.
+    assert quick_solutions[1].distance(cv).max() < 1e-3
+    # Held vertices hardly move (the FEM's held set is the rule on its own, finer boundary).
+    assert np.linalg.norm(u1[fixed]) < 0.1 * np.linalg.norm(u1[~fixed])
+
+
+def test_reference_displacement_scales_and_caches(kidney, quick_solutions):
+    cv, _, _ = kidney.coarse_surface()
+    u1 = fo.reference_displacement(kidney, 0.3, cv, level=1)  # from the private cache
+    np.testing.assert_allclose(u1, quick_solutions[1].displacement(cv), rtol=1e-12, atol=0)
+    u2 = fo.reference_displacement(kidney, 0.3, cv, 2.0e5, level=1)
+    np.testing.assert_allclose(u2, u1 / 2.0e5, rtol=1e-12)
+    with pytest.raises(ValueError, match="poisson_ratio"):
+        fo.reference_displacement(kidney, 0.6, cv, level=0)
+    with pytest.raises(ValueError, match="level"):
+        fo.reference_displacement(kidney, 0.3, cv, level=99)
+    with pytest.raises(ValueError, match="young_modulus"):
+        fo.reference_displacement(kidney, 0.3, cv, -1.0, level=0)
+    with pytest.raises(ValueError, match="points"):
+        fo.reference_displacement(kidney, 0.3, cv[:, :2], level=0)
+
+
+def test_bem_on_the_kidney_against_the_quick_reference(kidney, quick_solutions):
+    from mjbem.bem import Compliance
+
+    v, f, fixed = kidney.coarse_surface(800)  # conforming mesh
+    forces = kidney.nodal_forces(v, f, fixed)
+    u = Compliance.build(v, f, fixed, 1.0, 0.3).displacement(forces)
+    error = relative_l2(u, quick_solutions[1].displacement(v), ~fixed)
+    assert error < 0.09, error  # measured 0.070; see the module docstring
+    # The plain vertex-held mesh of the same size is much further off (measured 0.125).
+    pv, pf, pfixed = kidney.coarse_surface(800, conforming=False)
+    pu = Compliance.build(pv, pf, pfixed, 1.0, 0.3).displacement(kidney.nodal_forces(pv, pf, pfixed))
+    assert relative_l2(pu, quick_solutions[1].displacement(pv), ~pfixed) > 1.3 * error

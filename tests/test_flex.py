@@ -1,0 +1,120 @@
+"""MuJoCo's own tetrahedral flex on the organ benchmark (mjbem.bench.flex).
+
+One small liver mesh (100 surface vertices) keeps these fast. The flex under the discrete
+integrator is a linear-tetrahedron (Saint Venant-Kirchhoff) FEM relaxed in time; its steady
+state must match the same mesh solved as linear P1 FEM up to the small-strain nonlinearity
+(strain ~ p0 / E = 1 %, so ~1 % relative) and the steady-state tolerance.
+"""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+pytest.importorskip("tetgen")
+
+from mjbem.bench import flex  # noqa: E402
+from mjbem.fem_organ import OrganPatchProblem  # noqa: E402
+
+N = 100
+E, NU = 1.0e5, 0.45
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return OrganPatchProblem("liver")
+
+
+@pytest.fixture(scope="module")
+def result(problem):
+    return flex.flex_static(problem, N, E, NU, quick=True, find_stable=False, reference=False)
+
+
+def test_mesh_keeps_the_surface_first(problem):
+    mesh = flex.flex_mesh(problem, N)
+    v, _, held = problem.coarse_surface(N)
+    np.testing.assert_array_equal(mesh.nodes[: len(v)], v)
+    np.testing.assert_array_equal(mesh.held, held)
+    assert mesh.held.any() and not mesh.held.all()
+    assert mesh.volume > 0
+
+
+def test_compiles_and_reaches_a_finite_steady_state(problem, result):
+    assert result["bounded"] and result["settled"], result["note"]
+    u = result["displacement"]
+    assert u.shape == (flex.flex_mesh(problem, N).n_surface, 3)
+    assert np.all(np.isfinite(u))
+    assert result["step_s"] > 0 and result["steps"] > 0 and result["nv"] > 0
+
+
+def test_held_vertices_do_not_move(problem, result):
+    mesh = flex.flex_mesh(problem, N)
+    u = result["displacement"]
+    # pinned to the world: fixed up to the 10 digits of the MJCF point text (~1e-11 m)
+    assert np.abs(u[mesh.held]).max() < 1e-9
+    assert np.abs(u[~mesh.held]).max() > 1e-5
+
+
+def test_steady_state_is_the_same_mesh_as_linear_fem(result):
+    # 1 % steady-state tolerance (quick) plus ~1 % geometric nonlinearity of SVK at 1 % strain
+    assert result["p1_error"] < 0.04
+
+
+def test_displacement_follows_the_patch_load(problem, result):
+    mesh = flex.flex_mesh(problem, N)
+    u = result["displacement"]
+    f = mesh.forces
+    loaded = np.linalg.norm(f, axis=1) > 0.2 * np.linalg.norm(f, axis=1).max()
+    # The work done by the load is positive, and under the patch the surface moves along it.
+    assert np.sum(f * u) > 0
+    mean_u = u[loaded].mean(axis=0)
+    cos = mean_u @ problem.direction / np.linalg.norm(mean_u)
+    assert cos > 0.7
+
+
+def test_poisson_half_is_run_just_below_and_said(problem):
+    r = flex.flex_static(problem, N, E, 0.5, quick=True, find_stable=False, reference=False)
+    assert r["mujoco_poisson"] == flex.NU_NEAR_INCOMPRESSIBLE
+    assert "rejects nu=0.5" in r["note"]
+    assert r["bounded"] and np.all(np.isfinite(r["displacement"]))
+
+
+def test_implicitfast_is_rejected_by_mujoco(problem):
+    r = flex.flex_static(problem, N, E, NU, integrator="implicitfast", quick=True,
+                         find_stable=False, reference=False)
+    assert not r["stable"] and "rejected by MuJoCo" in r["note"]
+    assert np.all(np.isnan(r["displacement"]))
+
+
+def test_explicit_euler_has_a_stability_limit(problem):
+    # Euler integrates the flex elasticity explicitly: stable below about 2 / omega_max.
+    mesh = flex.flex_mesh(problem, N)
+    mass = flex._density(problem) * mesh.volume
+    lin = flex.p1_static(mesh, E, NU, point_mass=mass / mesh.nodes.shape[0])
+    xml = flex.flex_xml(mesh, E, NU, timestep=1e-3, integrator="Euler", mass=mass, damping=1e-4)
+    model, data, error = flex._compile(xml)
+    assert error is None
+    h = flex.stable_timestep(model, data, mesh, lin, integrator="Euler", quick=True)
+    bound = 2.0 / lin.omega_max
+    # bisection ratio 1.5 in quick mode, and omega_max is an estimate: a factor 3 either way
+    assert bound / 3 < h < 3 * bound
+
+
+def test_rows_quick_are_finite():
+    rows = flex.flex_rows(quick=True, poisson_ratios=(0.45,))
+    assert rows
+    for r in rows:
+        assert r["method"] == "mujoco flex"
+        for key in ("error", "step_s", "precompute_s", "memory_mb"):
+            assert np.isfinite(r[key]) and r[key] > 0, (key, r)
+
+
+def test_hard_cases_quick_shape():
+    rows = flex.flex_hard_cases(quick=True)
+    keys = {"case", "solver", "timestep", "young_modulus", "poisson_ratio", "integrator", "stable",
+            "displacement_error", "nan_count", "note"}
+    assert rows and all(keys <= set(r) for r in rows)
+    assert all(r["case"] == "press" and r["solver"] == "mujoco flex" for r in rows)
+    rejected = [r for r in rows if r["integrator"] in ("implicit", "implicitfast") or r["poisson_ratio"] >= 0.5]
+    assert rejected and all(not r["stable"] and "rejected" in r["note"] for r in rejected)
+    ran = [r for r in rows if r["bounded"]]
+    assert ran and all(np.isfinite(r["displacement_error"]) for r in ran)
