@@ -1,8 +1,11 @@
 """The main job: ``python -m mjbem``.
 
-Runs one scripted palpation episode on the liver scene (``mjbem/Palpation-v0``), prints its force
-trace summary and per-step timings, and writes ``out/episode.mp4`` where a GL backend exists
-(:func:`mjbem.envs.episode.run_episode`).
+Runs the scripted press-and-grasp episode on the liver scene (:mod:`mjbem.episode`: the probe
+presses the liver, the grasper grasps its inferior border, lifts it and lets go), prints the
+force trace summary and the per-step timings, writes the force trace to
+``out/episode_forces.csv`` and the rendered episode to ``out/episode.mp4`` where a GL backend
+exists. ``python -m mjbem --env mjbem/Palpation-v0`` runs one scripted episode of an environment
+instead (:func:`mjbem.envs.episode.run_episode`).
 
 ``python -m mjbem --static`` runs the static BEM demo instead: an organ-like body (``shapes.organ_like``,
 10 cm long, ~1200 vertices) held on the quarter of its length with the smallest x, pressed on
@@ -81,16 +84,22 @@ def main(argv=None) -> int:
     parser.add_argument("--static", action="store_true", help="the static BEM demo, no MuJoCo")
     parser.add_argument("--frequency", type=int, default=11,
                         help="static demo: geodesic frequency (10 m^2 + 2 vertices)")
-    parser.add_argument("--env", default="mjbem/Palpation-v0", help="episode: environment id")
+    parser.add_argument("--env", default=None,
+                        help="run one scripted episode of this environment id instead")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--video", default="out/episode.mp4", help="episode: MP4 path ('' for none)")
     args = parser.parse_args(argv)
     if args.static:
         run(args.frequency)
         return 0
-    from .envs.episode import run_episode
+    if args.env is not None:
+        from .envs.episode import run_episode
 
-    run_episode(args.env, seed=args.seed, video=args.video or None)
+        run_episode(args.env, seed=args.seed, video=args.video or None)
+        return 0
+    from .episode import run_press_and_grasp
+
+    run_press_and_grasp(video=args.video or None)
     return 0
 
 

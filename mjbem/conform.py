@@ -361,8 +361,6 @@ def _graded(field, vertices, faces, samples, h0, edge_ratio, grading):
     ``(vertices, faces, on_curve)``."""
     from scipy.spatial import cKDTree
 
-    from mjbem import fem_reference as fr
-
     on_curve = np.zeros(len(vertices), dtype=bool)
     vertices, faces, on_curve = _conform(field, vertices, faces, on_curve)
     if len(samples) == 0 or edge_ratio >= 1.0 / _BISECT_SLACK:
@@ -370,21 +368,55 @@ def _graded(field, vertices, faces, samples, h0, edge_ratio, grading):
     h_curve = edge_ratio * h0
     for _ in range(64):
         tree = cKDTree(np.vstack([samples, vertices[on_curve]]))
-        tri = vertices[faces]
-        longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
-        distance = tree.query(tri.mean(axis=1))[0]
-        distance = np.maximum(distance - 0.5 * longest, 0.0)
-        target = np.minimum(h0, h_curve + grading * distance)
-        marked = longest > _BISECT_SLACK * target
-        if not marked.any():
+        refined = bisect_toward(vertices, faces, tree, h0, h_curve, grading,
+                                lambda p: field.project(p)[0])
+        if refined is None:
             break
         n_old = len(vertices)
-        _, faces, parents = fr._bisect(vertices, faces, vertices, marked)
-        mid = 0.5 * (vertices[parents[:, 0]] + vertices[parents[:, 1]])
-        vertices = np.vstack([vertices[:n_old], field.project(mid)[0]])
-        on_curve = np.concatenate([on_curve, np.zeros(len(mid), dtype=bool)])
+        vertices, faces = refined
+        on_curve = np.concatenate([on_curve, np.zeros(len(vertices) - n_old, dtype=bool)])
         vertices, faces, on_curve = _conform(field, vertices, faces, on_curve)
     return vertices, faces, on_curve
+
+
+def bisect_toward(vertices, faces, tree, h_far, h_near, grading, project):
+    """One round of conforming longest-edge bisection towards a set of points.
+
+    A triangle is bisected where its longest edge exceeds ``_BISECT_SLACK`` times the target
+    size ``min(h_far, h_near + grading * d)``, ``d`` the distance from its centroid (less half
+    its longest edge) to the nearest point of ``tree``; new vertices are the edge midpoints
+    mapped by ``project`` (onto the true surface).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (f, 3) int
+    tree : scipy.spatial.cKDTree
+        The points to refine towards (m).
+    h_far, h_near : float
+        Target edge far from and at the points (m).
+    grading : float
+        Growth of the target edge per unit distance.
+    project : callable
+        ``project(points (k, 3)) -> (k, 3)``.
+
+    Returns
+    -------
+    (vertices, faces) or None
+        The refined mesh (old vertices first), or None when no triangle needs bisecting.
+    """
+    from mjbem import fem_reference as fr
+
+    tri = vertices[faces]
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
+    distance = np.maximum(tree.query(tri.mean(axis=1))[0] - 0.5 * longest, 0.0)
+    marked = longest > _BISECT_SLACK * np.minimum(h_far, h_near + grading * distance)
+    if not marked.any():
+        return None
+    n_old = len(vertices)
+    _, faces, parents = fr._bisect(vertices, faces, vertices, marked)
+    mid = 0.5 * (vertices[parents[:, 0]] + vertices[parents[:, 1]])
+    return np.vstack([vertices[:n_old], project(mid)]), faces
 
 
 def _min_angle_deg(vertices, faces) -> float:

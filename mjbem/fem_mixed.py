@@ -143,16 +143,7 @@ def solve_elasticity_mixed(mesh, mesh1, young_modulus: float, poisson_ratio: flo
     b = _divergence_matrix(basis, scalar_basis, pressure_basis)
     m = _mass_matrix(pressure_basis)
 
-    boundary_dofs = np.unique(basis.get_dofs().flatten())
-    node_dofs = boundary_dofs.reshape(-1, 3)
-    if not np.all(node_dofs == node_dofs[:, :1] + np.arange(3)):
-        raise RuntimeError("unexpected degree-of-freedom layout")
-    locations = basis.doflocs[:, node_dofs[:, 0]].T
-    is_held = np.asarray(held(locations), dtype=bool)
-    fixed = node_dofs[is_held].ravel()
-    u = np.zeros(basis.N)
-    if u_held is not None and is_held.any():
-        u[node_dofs[is_held]] = np.asarray(u_held(locations[is_held]), dtype=float)
+    fixed, u = fr._held_dofs(basis, held, u_held)
     load = fr._traction_load(mesh, mesh1, basis, held, traction)
     free = np.setdiff1d(np.arange(basis.N), fixed)
     a_ff = a[free][:, free].tocsr()

@@ -324,7 +324,7 @@ def fem_surface(problem: OrganPatchProblem, level: int):
     """
     from scipy.spatial import cKDTree
 
-    from mjbem import fem_reference as fr
+    from mjbem.conform import bisect_toward
     from mjbem.surfaces import _Projector, remesh
 
     n_uniform, depth = LEVELS[int(level)]
@@ -337,20 +337,10 @@ def fem_surface(problem: OrganPatchProblem, level: int):
     tree = cKDTree(_held_boundary_points(problem))
     h_edge = h0 / 2.0**depth
     for _ in range(8 * depth):
-        tri = v[f]
-        distance = tree.query(tri.mean(axis=1))[0]
-        longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
-        distance = np.maximum(distance - 0.5 * longest, 0.0)
-        target = np.minimum(h0, h_edge + _GRADING * distance)
-        marked = longest > _BISECT_SLACK * target
-        if not marked.any():
+        refined = bisect_toward(v, f, tree, h0, h_edge, _GRADING, lambda p: projector.project(p)[0])
+        if refined is None:
             break
-        n_old = len(v)
-        # _bisect places new vertices on the unit sphere from its first argument; replace them by
-        # the edge midpoints projected onto the fine surface.
-        _, f, parents = fr._bisect(v, f, v, marked)
-        mid = 0.5 * (v[parents[:, 0]] + v[parents[:, 1]])
-        v = np.vstack([v[:n_old], projector.project(mid)[0]])
+        v, f = refined
     return v, f, h0
 
 

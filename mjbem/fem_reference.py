@@ -979,18 +979,7 @@ def solve_elasticity(mesh, mesh1, young_modulus: float, poisson_ratio: float, *,
     lam, mu = lame_parameters(young_modulus, poisson_ratio)
     stiffness = _stiffness(scalar_basis, basis, lam, mu)
 
-    # Boundary nodes (vertices and mid-edge nodes), all three components of each together.
-    boundary_dofs = np.unique(basis.get_dofs().flatten())
-    node_dofs = boundary_dofs.reshape(-1, 3)  # consecutive component triples
-    if not np.all(node_dofs == node_dofs[:, :1] + np.arange(3)):
-        raise RuntimeError("unexpected degree-of-freedom layout")
-    locations = basis.doflocs[:, node_dofs[:, 0]].T
-    is_held = np.asarray(held(locations), dtype=bool)
-    fixed = node_dofs[is_held].ravel()
-    u = np.zeros(basis.N)
-    if u_held is not None and is_held.any():
-        u[node_dofs[is_held]] = np.asarray(u_held(locations[is_held]), dtype=float)
-
+    fixed, u = _held_dofs(basis, held, u_held)
     load = _traction_load(mesh, mesh1, basis, held, traction)
     free = np.setdiff1d(np.arange(basis.N), fixed)
     k_ff = stiffness[free][:, free].tocsr()
@@ -1022,6 +1011,32 @@ def solve_elasticity(mesh, mesh1, young_modulus: float, poisson_ratio: float, *,
         solve_s=solve_s, work=float(load @ u),  # external work f . u (twice the energy if u_held = 0)
     )
     return FemSolution(facet_points, facet_u, meta)
+
+
+def _held_dofs(basis, held, u_held):
+    """The held degrees of freedom of a vector P2 basis and their prescribed values.
+
+    Boundary nodes (vertices and mid-edge nodes) are held, all three components together, where
+    ``held(locations (m, 3)) -> (m,) bool`` says so; ``u_held(locations) -> (m, 3)`` (or None:
+    zero) gives their displacement.
+
+    Returns
+    -------
+    fixed : (k,) int
+        Held dofs.
+    u : (basis.N,) float
+        Zero except the prescribed values on ``fixed``.
+    """
+    boundary_dofs = np.unique(basis.get_dofs().flatten())
+    node_dofs = boundary_dofs.reshape(-1, 3)  # consecutive component triples
+    if not np.all(node_dofs == node_dofs[:, :1] + np.arange(3)):
+        raise RuntimeError("unexpected degree-of-freedom layout")
+    locations = basis.doflocs[:, node_dofs[:, 0]].T
+    is_held = np.asarray(held(locations), dtype=bool)
+    u = np.zeros(basis.N)
+    if u_held is not None and is_held.any():
+        u[node_dofs[is_held]] = np.asarray(u_held(locations[is_held]), dtype=float)
+    return node_dofs[is_held].ravel(), u
 
 
 def _traction_load(mesh, mesh1, basis, held, traction):

@@ -23,6 +23,7 @@ from mjbem.coupling import (
     solve_contacts,
 )
 
+from mjbem.bench.cases import GRASPER_FILE, GRASPER_SCENE
 from organ_fixtures import (
     MOCAP_PROBE,
     PROBE_RADIUS,
@@ -468,19 +469,7 @@ def test_instrument_starting_inside_is_reported_then_released():
 # grasping
 # --------------------------------------------------------------------------------------------
 
-GRASPER = """
-<mujoco>
-  <option timestep="{dt}" integrator="implicitfast"/>
-  <asset><model name="grasper" file="{file}"/></asset>
-  <worldbody>
-    <frame name="mount" quat="0 0.70710678 0 0.70710678">
-      <attach model="grasper" body="grasper" prefix=""/>
-    </frame>
-  </worldbody>
-  <custom>
-    <text name="mjbem:organ:organ" data="pos=0 0 0"/>
-  </custom>
-</mujoco>"""
+GRASPER = GRASPER_SCENE   # the grasper mounted shaft along +x (mjbem.bench.cases)
 
 
 def test_grasp_drags_the_surface_and_release_recovers():
@@ -488,16 +477,13 @@ def test_grasp_drags_the_surface_and_release_recovers():
     a 6 mm plate, lifts 1 cm and opens: the grasped points follow the jaws, the sensor feels
     the plate pulling down, and after the release the plate recovers with its viscosity."""
     OPEN, SQUEEZE = 0.015, 0.009                           # jaw gaps (m), flap 12 mm
-    from pathlib import Path
-
     import mujoco
 
     from mjbem.scene import load_scene
 
     organ = plate_organ(100e3)
-    file = Path(__file__).resolve().parents[1] / "models" / "instruments" / "grasper.xml"
     dt = 0.002
-    xml = GRASPER.format(dt=dt, file=file)
+    xml = GRASPER.format(dt=dt, file=GRASPER_FILE)
     model, data, plugin = load_scene(mujoco.MjSpec.from_string(xml), organs={"organ": organ})
     coupling = plugin.organs["organ"].coupling
     bottom = np.asarray(organ.surfaces.coarse.vertices)[:, 2].min()
@@ -557,8 +543,7 @@ def _grasper_on_plate(dt, integrator="implicitfast"):
     from mjbem.scene import load_scene
 
     organ = plate_organ(100e3)
-    file = Path(__file__).resolve().parents[1] / "models" / "instruments" / "grasper.xml"
-    xml = GRASPER.format(dt=dt, file=file).replace('"implicitfast"', f'"{integrator}"')
+    xml = GRASPER.format(dt=dt, file=GRASPER_FILE).replace('"implicitfast"', f'"{integrator}"')
     model, data, plugin = load_scene(mujoco.MjSpec.from_string(xml), organs={"organ": organ})
     bottom = np.asarray(organ.surfaces.coarse.vertices)[:, 2].min()
     data.mocap_pos[0] = [0.05 + 0.008, 0.0, bottom - 1e-4]    # jaws 12 mm over the flap's end

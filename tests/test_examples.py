@@ -120,7 +120,35 @@ def test_train_policy(tmp_path, monkeypatch):
 
 
 def test_main_episode(tmp_path, capsys):
-    """The README's main job: one scripted palpation episode, its video where GL exists."""
+    """The README's main job: the scripted press-and-grasp episode on the liver scene, its force
+    trace, and its video where GL exists."""
+    from mjbem.episode import PRESS_DEPTH, run_press_and_grasp
+
+    result = run_press_and_grasp(video=tmp_path / "episode.mp4", trace=tmp_path / "trace.csv")
+    out = capsys.readouterr().out
+    assert "per MuJoCo step" in out and "press: first contact" in out and "grasp:" in out, out
+    phases = result["phases"]
+    assert phases[-1] == "done", f"the script did not finish: ended in {phases[-1]!r}"
+    probe = np.linalg.norm(result["probe_force"], axis=1)
+    hold = probe[phases == "hold press"]
+    # The press holds a mocap probe at a set depth: the BEM force is steady (no oscillation).
+    assert hold.min() > 0.1 and np.ptp(hold) < 0.01 * hold.mean(), (hold.min(), np.ptp(hold))
+    # The jaws take the tissue once both press it (closing, or as the lift brings the lower jaw
+    # up to it), keep it through the rest of the lift, and let go when they open.
+    grasped = result["grasped"]
+    lift = grasped[phases == "lift"]
+    assert lift[len(lift) // 4:].min() > 0, f"tissue not held while lifting: {lift}"
+    assert grasped[phases == "back off"][-1] == 0, "tissue not let go after opening"
+    grasper = np.linalg.norm(result["grasper_force"], axis=1)
+    assert grasper[phases == "lift"].max() > 0.1 and grasper[-1] < 1e-6
+    lines = (tmp_path / "trace.csv").read_text().splitlines()
+    assert len(lines) == len(phases) + 1 and lines[0].startswith("time_s,probe_fx_N")
+    assert result["video"] is None or result["video"].stat().st_size > 10_000
+    assert PRESS_DEPTH > 0
+
+
+def test_env_episode(tmp_path, capsys):
+    """``python -m mjbem --env ID``: one scripted palpation episode, its video where GL exists."""
     pytest.importorskip("gymnasium")
     from mjbem.envs.episode import run_episode
 

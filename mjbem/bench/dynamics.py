@@ -26,15 +26,25 @@ def add_arguments(parser) -> None:
     parser.add_argument("--quick", action="store_true", help="kidney, 200 repeats")
 
 
-def main(args) -> int:
-    os.environ.setdefault("MJBEM_QUIET", "1")
-    from ..organ import Organ
+def random_contact_step(organ, repeats: int, dt: float = DT):
+    """The benchmark's organ step: a new 0.5 N contact force at a random free particle (one of
+    ``repeats`` drawn with seed 0; particles on faces touching the held region are left out),
+    then ``organ.step(dt)``, so the targets are recomputed every step (the worst case).
 
-    model, repeats = ("kidney", 200) if args.quick else (args.model, args.repeats)
-    organ = Organ.from_model(model, particle_density=args.particle_density, mask_scale=MASK_SCALE)
-    rng = np.random.default_rng(0)
-    free_particles = np.flatnonzero(~organ.fixed[organ.surfaces.coarse.faces[organ.surfaces.particles.face]].any(axis=1))
-    picks = rng.choice(free_particles, repeats)
+    Returns
+    -------
+    step : callable
+        One step; successive calls cycle through the drawn particles.
+    picks : (repeats,) int
+        The particles.
+    force : (3,) float
+        The force (N).
+    state : dict
+        ``{"i": calls so far}`` (shared with ``step``).
+    """
+    faces = np.asarray(organ.surfaces.coarse.faces)
+    free = np.flatnonzero(~organ.fixed[faces[organ.surfaces.particles.face]].any(axis=1))
+    picks = np.random.default_rng(0).choice(free, repeats)
     force = np.array([0.0, 0.0, -0.5])
     state = {"i": 0}
 
@@ -42,7 +52,18 @@ def main(args) -> int:
         organ.clear_forces()
         organ.apply_forces(force, particles=[picks[state["i"] % repeats]])
         state["i"] += 1
-        organ.step(DT)
+        organ.step(dt)
+
+    return step, picks, force, state
+
+
+def main(args) -> int:
+    os.environ.setdefault("MJBEM_QUIET", "1")
+    from ..organ import Organ
+
+    model, repeats = ("kidney", 200) if args.quick else (args.model, args.repeats)
+    organ = Organ.from_model(model, particle_density=args.particle_density, mask_scale=MASK_SCALE)
+    step, picks, force, state = random_contact_step(organ, repeats, DT)
 
     # Parts of the step, each on its own, cycling through the same random contact points (so
     # that the operator rows come from memory, as in a real step, not from the cache).

@@ -50,7 +50,7 @@ Steady state (:func:`settle`)
     ``pi / omega_1`` are both below ``rtol`` of the deformation, or at a cap on simulated time,
     steps or wall time.
 
-Run ``python -m mjbem.bench.flex [--quick]`` for the tables.
+Run ``python -m mjbem.bench flex [--quick]`` for the tables.
 """
 
 from __future__ import annotations
@@ -956,11 +956,3 @@ def main(args) -> int:
                   f"{c['note'][:110]}")
     return 0
 
-
-if __name__ == "__main__":
-    import argparse
-    import sys
-
-    p = argparse.ArgumentParser(prog="python -m mjbem.bench.flex", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    sys.exit(main(p.parse_args()))

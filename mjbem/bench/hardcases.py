@@ -46,7 +46,7 @@ coupling's forces held over its four stages; other integrators with ``mj_step1``
 ``mj_step2``). Euler and RK4 are explicit in the actuators' velocity feedback: a stiff servo
 limits their step whatever the organ does, and the rows say so.
 
-``python -m mjbem.bench.hardcases [--quick]`` prints the matrix and its summary (``add_arguments``
+``python -m mjbem.bench hardcases [--quick]`` prints the matrix and its summary (``add_arguments``
 and ``main`` follow the ``python -m mjbem.bench <name>`` convention).
 """
 
@@ -615,11 +615,3 @@ def main(args) -> int:
           f"stable everywhere: {s['default_integrator_stable']}")
     return 0
 
-
-if __name__ == "__main__":
-    import argparse
-    import sys
-
-    _parser = argparse.ArgumentParser(prog="python -m mjbem.bench.hardcases", description=__doc__.splitlines()[0])
-    add_arguments(_parser)
-    sys.exit(main(_parser.parse_args()))

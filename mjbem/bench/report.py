@@ -615,22 +615,12 @@ def _organ_step_time(model, compliance, repeats) -> float:
     contact force at a random free particle every step, on the organ built on ``compliance``."""
     from ..material import Material
     from ..organ import Organ
+    from .dynamics import random_contact_step
 
     material = Material.porcine_liver().replace(poisson_ratio=compliance.poisson_ratio,
                                                 young_modulus=compliance.young_modulus)
     organ = Organ(model.surfaces, material, fixed=model.fixed, compliance=compliance, mask_scale=MASK_SCALE)
-    coarse_faces = np.asarray(model.surfaces.coarse.faces)
-    free = np.flatnonzero(~organ.fixed[coarse_faces[model.surfaces.particles.face]].any(axis=1))
-    picks = np.random.default_rng(0).choice(free, repeats)
-    force = np.array([0.0, 0.0, -0.5])
-    state = {"i": 0}
-
-    def step():
-        organ.clear_forces()
-        organ.apply_forces(force, particles=[picks[state["i"] % repeats]])
-        state["i"] += 1
-        organ.step(STEP_DT)
-
+    step = random_contact_step(organ, repeats, STEP_DT)[0]
     step()
     return median_time(step, repeats)
 

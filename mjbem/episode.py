@@ -1,0 +1,302 @@
+"""The main job: a scripted press-and-grasp episode on the liver scene (``python -m mjbem``).
+
+The scene ``models/scenes/liver.xml`` (the liver held at its ligaments, a palpation probe above
+its right lobe, a grasper in front of its thin inferior border) is stepped with plain MuJoCo
+calls through :func:`mjbem.load_scene` / ``plugin.step()``, with instrument trajectories scripted
+in time:
+
+1. **press**: the probe (a mocap body) descends at ``DESCENT_SPEED`` until it touches, goes
+   ``PRESS_DEPTH`` deeper, holds, and rises again;
+2. **grasp**: the grasper (mocap shaft, jaw on a position servo) opens its jaws, advances over the
+   liver's edge, closes (the plugin grasps the tissue both jaws squeeze), lifts ``LIFT``,
+   holds, opens (the plugin lets go) and backs off, while the liver recovers with its viscosity.
+
+Every MuJoCo step records the force sensors (``liver_probe_force``, ``liver_grasper_force``),
+the number of grasped surface points, and the plugin's timings (MuJoCo's step, the organ
+update). The summary of the force trace and of the per-step timings is printed; the trace is
+written as CSV, and the episode rendered to MP4 (force plot beside it) where MuJoCo has an
+offscreen GL backend (``MUJOCO_GL=egl`` or ``osmesa`` on a headless machine).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Script", "run_press_and_grasp"]
+
+#: Probe descent and press speed (m/s), depth beyond first contact (m), hold (s).
+DESCENT_SPEED = 0.05
+PRESS_SPEED = 0.01
+PRESS_DEPTH = 0.003
+PRESS_HOLD = 0.4
+#: Grasper: jaw gap when open (m), how far the jaws reach over the liver's inferior border (m),
+#: approach speed (m/s), closing time (s), lift (m) and its speed (m/s), holds (s), recovery
+#: after release (s).
+JAW_OPEN = 0.015
+JAW_LENGTH = 0.02
+GRASP_DEPTH = 0.006
+ADVANCE_SPEED = 0.05
+CLOSE_TIME = 0.25
+LIFT = 0.01
+LIFT_SPEED = 0.02
+GRASP_HOLD = 0.3
+RECOVERY = 0.6
+#: Video frame rate (frames per simulated second).
+FPS = 30
+
+
+@dataclass
+class Script:
+    """Time-scripted instrument targets for the liver scene (module docstring).
+
+    Parameters
+    ----------
+    model, data : mujoco.MjModel, mujoco.MjData
+    plugin : mjbem.scene.ScenePlugin
+    """
+
+    model: object
+    data: object
+    plugin: object
+
+    def __post_init__(self):
+        m = self.model
+        self.probe = int(m.body("probe").mocapid[0])
+        self.grasper = int(m.body("grasper").mocapid[0])
+        self.jaw = int(m.actuator("grasper_open").id)
+        self.probe_start = self.data.mocap_pos[self.probe].copy()
+        self.grasper_start = self.data.mocap_pos[self.grasper].copy()
+        self.grasp_at = self.grasp_position()
+        self.phase = "descend"
+        self.phase_start = 0.0
+        self.contact_z = None
+
+    def grasp_position(self) -> np.ndarray:
+        """Where the grasper's origin (jaw b's inner face at the shaft end) goes to grasp: the
+        free liver vertex of least y (the inferior border) near the grasper's x, the jaws
+        centred on the border's mid-height and reaching ``GRASP_DEPTH`` over it (m, world)."""
+        v = np.asarray(self.plugin.surface("liver"))
+        free = ~self.plugin.organs["liver"].organ.fixed
+        x0 = self.grasper_start[0]
+        cand = np.flatnonzero(free & (np.abs(v[:, 0] - x0) < 0.01))
+        if not cand.size:
+            raise ValueError(f"no free liver vertex within 1 cm of the grasper's x = {x0:.3f} m")
+        border = v[cand[np.argmin(v[cand, 1])]]
+        slab = (np.abs(v[:, 0] - border[0]) < 0.006) & (v[:, 1] <= border[1] + GRASP_DEPTH)
+        mid = 0.5 * (v[slab, 2].min() + v[slab, 2].max())
+        return np.array([border[0], border[1] + GRASP_DEPTH - JAW_LENGTH, mid - 0.5 * JAW_OPEN])
+
+    def _to(self, phase, t):
+        self.phase, self.phase_start = phase, t
+
+    def __call__(self, t: float, dt: float, probe_force: float) -> None:
+        """Set the instrument targets for the step that starts at time ``t`` (s)."""
+        d = self.data
+        s = t - self.phase_start
+        z = d.mocap_pos[self.probe, 2]
+        if self.phase == "descend":
+            d.mocap_pos[self.probe, 2] = z - DESCENT_SPEED * dt
+            if probe_force > 0.0:
+                self.contact_z = z
+                self._to("press", t)
+        elif self.phase == "press":
+            d.mocap_pos[self.probe, 2] = max(z - PRESS_SPEED * dt, self.contact_z - PRESS_DEPTH)
+            if z <= self.contact_z - PRESS_DEPTH:
+                self._to("hold press", t)
+        elif self.phase == "hold press" and s >= PRESS_HOLD:
+            self._to("rise", t)
+        elif self.phase == "rise":
+            d.mocap_pos[self.probe, 2] = min(z + DESCENT_SPEED * dt, self.probe_start[2])
+            if z >= self.contact_z + 0.02:
+                self._to("advance", t)
+                d.ctrl[self.jaw] = JAW_OPEN
+        elif self.phase == "advance":
+            d.ctrl[self.jaw] = JAW_OPEN
+            path = self.grasp_at - self.grasper_start
+            reach = min(1.0, ADVANCE_SPEED * s / np.linalg.norm(path))
+            d.mocap_pos[self.grasper] = self.grasper_start + reach * path
+            if reach >= 1.0:
+                self._to("close", t)
+        elif self.phase == "close":
+            d.ctrl[self.jaw] = JAW_OPEN * max(0.0, 1.0 - s / CLOSE_TIME)
+            holding = bool(self.plugin.organs["liver"].coupling.grasps)
+            if (holding and s >= 0.05) or s >= CLOSE_TIME + 0.3:
+                self.lift_start = d.mocap_pos[self.grasper].copy()
+                self._to("lift", t)
+        elif self.phase == "lift":
+            d.mocap_pos[self.grasper, 2] = self.lift_start[2] + min(LIFT, LIFT_SPEED * s)
+            if LIFT_SPEED * s >= LIFT + LIFT_SPEED * GRASP_HOLD:
+                self._to("release", t)
+        elif self.phase == "release":
+            d.ctrl[self.jaw] = JAW_OPEN
+            if s >= 0.1:
+                self.release_pos = d.mocap_pos[self.grasper].copy()
+                self._to("back off", t)
+        elif self.phase == "back off":
+            back = self.grasper_start - self.grasp_at
+            d.mocap_pos[self.grasper] = self.release_pos + min(1.0, ADVANCE_SPEED * s / np.linalg.norm(back)) * back
+            if s >= RECOVERY:
+                self._to("done", t)
+
+
+def _summary(name, values_s):
+    v = np.asarray(values_s) * 1e6
+    return f"  {name}: median {np.median(v):.0f} us, p90 {np.percentile(v, 90):.0f} us, max {v.max():.0f} us"
+
+
+def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episode_forces.csv",
+                        width: int = 480, height: int = 480, max_time: float = 8.0,
+                        out=sys.stdout) -> dict:
+    """Run the scripted press-and-grasp episode and report it.
+
+    Parameters
+    ----------
+    scene : path, optional
+        An MJCF scene with a liver organ, a ``probe`` and a ``grasper`` (default
+        ``models/scenes/liver.xml``).
+    video : path or None
+        MP4 to write (skipped, with the reason, where there is no GL backend).
+    trace : path or None
+        CSV of the force trace: time (s), probe force xyz (N), grasper force xyz (N), grasped
+        points, phase.
+    width, height : int
+        Video frame size (pixels); the force plot is added beside it.
+    max_time : float
+        Simulated time limit (s).
+    out : file
+        Where the report goes.
+
+    Returns
+    -------
+    dict
+        ``times`` (k,), ``probe_force`` (k, 3), ``grasper_force`` (k, 3) (N), ``grasped`` (k,),
+        ``phases`` (k,) str, ``mujoco_s`` and ``organs_s`` (k,) per-step seconds, ``video``,
+        ``trace`` (paths or None).
+    """
+    import mujoco
+
+    from .models import MODELS_DIR
+    from .scene import load_scene
+
+    scene = Path(scene) if scene is not None else MODELS_DIR / "scenes" / "liver.xml"
+    model, data, plugin = load_scene(scene)
+    script = Script(model, data, plugin)
+    coupling = plugin.organs["liver"].coupling
+    dt = float(model.opt.timestep)
+
+    render, why = False, "no video asked"
+    if video is not None:
+        from .envs.video import gl_available
+
+        render, why = gl_available()
+    renderer = mujoco.Renderer(model, height, width) if render else None
+    frames, frame_every = [], max(1, int(round(1.0 / (FPS * dt))))
+
+    rows = []
+    t, k = 0.0, 0
+    wall0 = time.perf_counter()
+    while script.phase != "done" and t < max_time:
+        probe_f = np.linalg.norm(data.sensor("liver_probe_force").data)
+        script(t, dt, probe_f)
+        plugin.step()
+        t += dt
+        rows.append((t, *data.sensor("liver_probe_force").data, *data.sensor("liver_grasper_force").data,
+                     int(coupling.stats.get("grasped", 0)), script.phase,
+                     plugin.timings["mujoco"], plugin.timings["organs"]))
+        if renderer is not None and k % frame_every == 0:
+            plugin.update_render_mesh(renderer)
+            renderer.update_scene(data, camera="overview")
+            frames.append(renderer.render().copy())
+        k += 1
+    wall = time.perf_counter() - wall0
+    if renderer is not None:
+        renderer.close()
+
+    times = np.array([r[0] for r in rows])
+    probe = np.array([r[1:4] for r in rows])
+    grasper = np.array([r[4:7] for r in rows])
+    grasped = np.array([r[7] for r in rows])
+    phases = np.array([r[8] for r in rows])
+    mujoco_s = np.array([r[9] for r in rows])
+    organs_s = np.array([r[10] for r in rows])
+    for name, a in (("probe force", probe), ("grasper force", grasper)):
+        if not np.all(np.isfinite(a)):
+            raise RuntimeError(f"the episode produced a non-finite {name}")
+
+    written_trace = _write_trace(trace, times, probe, grasper, grasped, phases)
+    written_video = None
+    if frames:
+        from .envs.video import ForcePanel, side_by_side, write_video
+
+        total = np.linalg.norm(probe, axis=1) + np.linalg.norm(grasper, axis=1)
+        panel = ForcePanel(np.r_[0.0, times[::frame_every]], np.r_[0.0, total[::frame_every]],
+                           height, width, title="liver: |F| on probe + grasper")
+        written_video = write_video(video, (side_by_side(f, panel.frame(i)) for i, f in enumerate(frames)),
+                                    fps=FPS)
+
+    _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s, organs_s, wall, k,
+            written_trace, written_video, why, len(frames))
+    return {"times": times, "probe_force": probe, "grasper_force": grasper, "grasped": grasped,
+            "phases": phases, "mujoco_s": mujoco_s, "organs_s": organs_s,
+            "video": written_video, "trace": written_trace}
+
+
+def _write_trace(path, times, probe, grasper, grasped, phases):
+    if path is None:
+        return None
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w") as f:
+        f.write("time_s,probe_fx_N,probe_fy_N,probe_fz_N,grasper_fx_N,grasper_fy_N,grasper_fz_N,"
+                "grasped_points,phase\n")
+        for i in range(len(times)):
+            f.write(f"{times[i]:.4f}," + ",".join(f"{x:.6g}" for x in (*probe[i], *grasper[i]))
+                    + f",{grasped[i]},{phases[i]}\n")
+    return path
+
+
+def _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s, organs_s, wall,
+            steps, trace, video, why, n_frames):
+    p = lambda *a: print(*a, file=out)  # noqa: E731
+    fp, fg = np.linalg.norm(probe, axis=1), np.linalg.norm(grasper, axis=1)
+    p(f"mjbem main job: scripted press and grasp on {scene.name}, {steps} MuJoCo steps of "
+      f"{model.opt.timestep * 1e3:g} ms ({times[-1]:.2f} s simulated, {wall:.2f} s wall clock)")
+    hold = phases == "hold press"
+    touch = np.flatnonzero(fp > 0)
+    if touch.size:
+        p(f"  press: first contact at {times[touch[0]]:.3f} s; {PRESS_DEPTH * 1e3:g} mm deeper: "
+          f"max {fp.max():.3f} N" + (f", held at {fp[hold].mean():.3f} N (peak-to-peak "
+                                     f"{np.ptp(fp[hold]):.2e} N)" if hold.any() else ""))
+    else:
+        p("  press: the probe never touched the liver")
+    lifted = phases == "lift"
+    if grasped.max() > 0:
+        first = np.flatnonzero(grasped > 0)[0]
+        p(f"  grasp: {grasped.max()} surface points grasped at {times[first]:.3f} s; max grasper "
+          f"force {fg.max():.3f} N; while lifting {LIFT * 1e3:g} mm: {fg[lifted].max():.3f} N"
+          if lifted.any() else f"  grasp: {grasped.max()} points grasped")
+        released = np.flatnonzero((grasped == 0) & (np.arange(len(grasped)) > first))
+        if released.size:
+            p(f"  release: at {times[released[0]]:.3f} s; grasper force at the end "
+              f"{fg[-1]:.2e} N")
+    else:
+        p(f"  grasp: nothing grasped (max grasper force {fg.max():.3f} N)")
+    touching = (fp > 0) | (fg > 0)
+    later = np.arange(len(times)) > 0
+    p(f"  per MuJoCo step (the first, {organs_s[0]:.2f} s, loads the compiled kernels: left out):")
+    p(_summary("MuJoCo's own step", mujoco_s[later]))
+    if (touching & later).any():
+        p(_summary("organ update, instruments touching", organs_s[touching & later]))
+    if (~touching & later).any():
+        p(_summary("organ update, nothing touching", organs_s[~touching & later]))
+    if trace is not None:
+        p(f"  force trace: {trace}")
+    if video is not None:
+        p(f"  video: {video} ({n_frames} frames, {FPS} fps, force plot beside)")
+    else:
+        p(f"  video: not written ({why})")
