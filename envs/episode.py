@@ -28,7 +28,7 @@ def _summary_line(name, values, unit, scale=1.0, fmt=".3g"):
 
 def run_episode(env_id: str = "mjbem/Palpation-v0", *, seed: int = 0, steps: int | None = None,
                 video: str | Path | None = "out/episode.mp4", width: int = 480, height: int = 480,
-                out=sys.stdout) -> dict:
+                out=None) -> dict:
     """Run one scripted episode and report it.
 
     Parameters
@@ -45,8 +45,8 @@ def run_episode(env_id: str = "mjbem/Palpation-v0", *, seed: int = 0, steps: int
         GL backend (set ``MUJOCO_GL=egl`` or ``osmesa`` before MuJoCo is imported).
     width, height : int
         Video frame size (pixels); the force plot is added beside it.
-    out : file
-        Where the report goes.
+    out : file, optional
+        Where the report goes (default: the current ``sys.stdout``).
 
     Returns
     -------
@@ -56,6 +56,7 @@ def run_episode(env_id: str = "mjbem/Palpation-v0", *, seed: int = 0, steps: int
         ``mujoco_s``, ``organs_s``, ``env_s``, ``render_s`` arrays), ``steps_per_s``
         (without rendering), ``video`` (path or None), ``info`` (the last step's info).
     """
+    out = sys.stdout if out is None else out
     from . import make
     from .policies import scripted_policy
     from .video import ForcePanel, gl_available, side_by_side, write_video

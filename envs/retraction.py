@@ -41,6 +41,8 @@ import dataclasses
 
 import numpy as np
 
+from mjbem.episode import border_point, grasp_site
+
 from .base import (JawInstrument, OrganEnv, OrganEnvOptions, SafetyReward, VelocityInstrument,
                    _positive, reward_weights)
 from .geometry import segment_blocked
@@ -62,9 +64,6 @@ ENDOSCOPE_ELEVATIONS_DEG = (50.0, 55.0, 60.0, 65.0, 70.0, 75.0, 80.0)
 TARGET_TOP_BAND = 0.008
 #: Grasper orientation: body x (jaw opening) up, body z (shaft) towards -y, jaws towards +y.
 GRASPER_QUAT = (0.5, 0.5, -0.5, 0.5)
-#: Jaw length (m) and the depth (m) the jaws reach over the border at the grasp position.
-JAW_LENGTH = 0.02
-GRASP_DEPTH = 0.006
 #: Kidney target candidates: vertices within this distance (m) of the endoscope's aim.
 TARGET_RADIUS = 0.015
 #: Radius (m) around the grasp point over which the lift is averaged.
@@ -234,20 +233,13 @@ class RetractionEnv(OrganEnv):
 
     def _border_point(self, target):
         """The free liver vertex of least y (inferior border) within 1 cm of the target's x."""
-        v = self._liver_rest
-        cand = np.flatnonzero(self._liver_free & (np.abs(v[:, 0] - target[0]) < 0.01))
-        return v[cand[np.argmin(v[cand, 1])]]
+        return border_point(self._liver_rest, self._liver_free, target[0])
 
     def _grasp_site(self, target):
-        """The border point for a target and the grasper's hinge position to grasp it: the jaws
-        centred on the border's mid-height, reaching GRASP_DEPTH over it."""
-        v = self._liver_rest
-        border = self._border_point(target)
-        slab = (np.abs(v[:, 0] - border[0]) < 0.006) & (v[:, 1] <= border[1] + GRASP_DEPTH)
-        mid = 0.5 * (v[slab, 2].min() + v[slab, 2].max())
+        """The border point for a target and the grasper's hinge position to grasp it
+        (:func:`mjbem.episode.grasp_site`, jaws fully open)."""
         gap = JawInstrument.gap_for(self.instruments[1], 1.0)
-        hinge = np.array([border[0], border[1] + GRASP_DEPTH - JAW_LENGTH, mid - 0.5 * gap])
-        return border, hinge
+        return grasp_site(self._liver_rest, self._liver_free, target[0], gap)
 
     def lift_needed(self, target=None) -> float:
         """Border lift (m) at which the elastic lift shape uncovers ``target`` (default: the

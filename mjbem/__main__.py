@@ -30,8 +30,9 @@ FORCE = np.array([0.0, 0.0, -1.0])  # N, pressing down on the top
 MASK_SCALE = 0.02  # neighbours / vertices, the paper's range 0.01-0.05
 
 
-def run(frequency: int = 11, out=sys.stdout) -> dict:
+def run(frequency: int = 11, out=None) -> dict:
     """Build (or load) the operator, press the body once, print and return the summary."""
+    out = sys.stdout if out is None else out
     vertices, faces = shapes.organ_like(frequency)
     x = vertices[:, 0]
     fixed = shapes.held_end(vertices)

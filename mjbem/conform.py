@@ -48,6 +48,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mjbem.fem_reference import _BISECT_SLACK  # the bisection rule shared with _bisect's users
+
 __all__ = ["level_set", "conforming_mesh", "EDGE_RATIO", "GRADING", "MIN_ANGLE_DEG"]
 
 #: Edge length on the held-region boundary, as a fraction of the base mesh's mean edge ``h0``
@@ -62,8 +64,6 @@ __all__ = ["level_set", "conforming_mesh", "EDGE_RATIO", "GRADING", "MIN_ANGLE_D
 EDGE_RATIO = 1.0
 #: Growth of the target edge length per unit distance from the boundary (up to ``h0``).
 GRADING = 0.5
-#: A triangle is bisected while its longest edge exceeds this factor times the target length.
-_BISECT_SLACK = 1.4
 #: Of an edge crossing the boundary, an endpoint this close (fraction of the edge) is moved onto
 #: the crossing instead of splitting the edge.
 _SNAP_FRACTION = 0.25

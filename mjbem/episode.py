@@ -27,16 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Script", "run_press_and_grasp"]
+__all__ = ["Script", "run_press_and_grasp", "grasp_site", "border_point"]
 
 #: Probe descent and press speed (m/s), depth beyond first contact (m), hold (s).
 DESCENT_SPEED = 0.05
 PRESS_SPEED = 0.01
 PRESS_DEPTH = 0.003
 PRESS_HOLD = 0.4
-#: Grasper: jaw gap when open (m), how far the jaws reach over the liver's inferior border (m),
-#: approach speed (m/s), closing time (s), lift (m) and its speed (m/s), holds (s), recovery
-#: after release (s).
+#: Grasper: jaw gap when open (m), jaw length (m, models/instruments/grasper.xml), how far the
+#: jaws reach over the liver's inferior border (m), approach speed (m/s), closing time (s), lift
+#: (m) and its speed (m/s), holds (s), recovery after release (s).
 JAW_OPEN = 0.015
 JAW_LENGTH = 0.02
 GRASP_DEPTH = 0.006
@@ -48,6 +48,46 @@ GRASP_HOLD = 0.3
 RECOVERY = 0.6
 #: Video frame rate (frames per simulated second).
 FPS = 30
+
+
+def border_point(vertices, free, x: float) -> np.ndarray:
+    """The free vertex of least y (an organ's inferior border, y being cranial) within 1 cm
+    of ``x`` (m): ``(3,)``.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        The organ's coarse vertices (m, world).
+    free : (n,) bool
+        Its free (not held) vertices.
+    x : float
+        Where along x (m).
+    """
+    v = np.asarray(vertices, dtype=float)
+    cand = np.flatnonzero(np.asarray(free, bool) & (np.abs(v[:, 0] - x) < 0.01))
+    if not cand.size:
+        raise ValueError(f"no free vertex within 1 cm of x = {x:.3f} m")
+    return v[cand[np.argmin(v[cand, 1])]]
+
+
+def grasp_site(vertices, free, x: float, gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where a parallel-jaw grasper approaching along +y grasps an organ's inferior border.
+
+    The jaws (``JAW_LENGTH`` long, opened to ``gap``, the fixed jaw below) are centred on the
+    border's mid-height near ``x`` and reach ``GRASP_DEPTH`` over it.
+
+    Returns
+    -------
+    border : (3,) float
+        The border point (:func:`border_point`), m.
+    hinge : (3,) float
+        The grasper's origin there (the fixed jaw's inner face at the shaft end), m.
+    """
+    v = np.asarray(vertices, dtype=float)
+    border = border_point(v, free, x)
+    slab = (np.abs(v[:, 0] - border[0]) < 0.006) & (v[:, 1] <= border[1] + GRASP_DEPTH)
+    mid = 0.5 * (v[slab, 2].min() + v[slab, 2].max())
+    return border, np.array([border[0], border[1] + GRASP_DEPTH - JAW_LENGTH, mid - 0.5 * gap])
 
 
 @dataclass
@@ -77,19 +117,11 @@ class Script:
         self.contact_z = None
 
     def grasp_position(self) -> np.ndarray:
-        """Where the grasper's origin (jaw b's inner face at the shaft end) goes to grasp: the
-        free liver vertex of least y (the inferior border) near the grasper's x, the jaws
-        centred on the border's mid-height and reaching ``GRASP_DEPTH`` over it (m, world)."""
+        """Where the grasper's origin goes to grasp the liver's inferior border at the
+        grasper's x (:func:`grasp_site`), m, world."""
         v = np.asarray(self.plugin.surface("liver"))
         free = ~self.plugin.organs["liver"].organ.fixed
-        x0 = self.grasper_start[0]
-        cand = np.flatnonzero(free & (np.abs(v[:, 0] - x0) < 0.01))
-        if not cand.size:
-            raise ValueError(f"no free liver vertex within 1 cm of the grasper's x = {x0:.3f} m")
-        border = v[cand[np.argmin(v[cand, 1])]]
-        slab = (np.abs(v[:, 0] - border[0]) < 0.006) & (v[:, 1] <= border[1] + GRASP_DEPTH)
-        mid = 0.5 * (v[slab, 2].min() + v[slab, 2].max())
-        return np.array([border[0], border[1] + GRASP_DEPTH - JAW_LENGTH, mid - 0.5 * JAW_OPEN])
+        return grasp_site(v, free, self.grasper_start[0], JAW_OPEN)[1]
 
     def _to(self, phase, t):
         self.phase, self.phase_start = phase, t
@@ -151,7 +183,7 @@ def _summary(name, values_s):
 
 def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episode_forces.csv",
                         width: int = 480, height: int = 480, max_time: float = 8.0,
-                        out=sys.stdout) -> dict:
+                        out=None) -> dict:
     """Run the scripted press-and-grasp episode and report it.
 
     Parameters
@@ -168,8 +200,8 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
         Video frame size (pixels); the force plot is added beside it.
     max_time : float
         Simulated time limit (s).
-    out : file
-        Where the report goes.
+    out : file, optional
+        Where the report goes (default: the current ``sys.stdout``).
 
     Returns
     -------
@@ -178,6 +210,7 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
         ``phases`` (k,) str, ``mujoco_s`` and ``organs_s`` (k,) per-step seconds, ``video``,
         ``trace`` (paths or None).
     """
+    out = sys.stdout if out is None else out
     import mujoco
 
     from .models import MODELS_DIR

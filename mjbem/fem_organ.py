@@ -278,8 +278,6 @@ MIXED_FROM_NU = 0.49
 
 #: Growth of the target edge length per unit distance from the held-region boundary.
 _GRADING = 0.5
-#: A triangle is bisected while its longest edge exceeds this factor times the target length.
-_BISECT_SLACK = 1.4
 #: TetGen quality switches (radius-edge ratio, minimum dihedral angle in degrees).
 _TETGEN_MINRATIO = 1.5
 _TETGEN_MINDIHEDRAL = 12.0
@@ -465,10 +463,13 @@ def _checked_level(level) -> int:
 def _cache_key(problem: OrganPatchProblem, nu: float, level: int) -> str:
     from mjbem import cache
 
+    from mjbem.fem_reference import _BISECT_SLACK   # the graded bisection's (bisect_toward)
+
+    vertices, faces = problem.fine_surface()
     digest = cache.cache_key(
         "organ-fem-reference", _METHOD_VERSION, problem.organ, float(problem.width),
-        float(problem.p0), [float(c) for c in LOAD_TARGETS[problem.organ]], problem.fine_surface()[0],
-        problem.fine_surface()[1], repr(problem.rule), float(nu), int(level), repr(LEVELS[level]),
+        float(problem.p0), [float(c) for c in LOAD_TARGETS[problem.organ]], vertices,
+        faces, repr(problem.rule), float(nu), int(level), repr(LEVELS[level]),
         MIXED_FROM_NU, _GRADING, _BISECT_SLACK, _TETGEN_MINRATIO, _TETGEN_MINDIHEDRAL,
         _INTERIOR_SIZE)
     return f"organfem-{digest}"

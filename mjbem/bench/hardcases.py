@@ -273,9 +273,7 @@ def press_cell(dt, E, nu, integrator=DEFAULT_INTEGRATOR, instrument="servo", tra
         model, data, plugin = cases.probe_scene(organ, cases.MOCAP_PROBE, dt, top, height=START,
                                                 integrator=integrator)
     else:
-        kv = 2.0 * math.sqrt(SERVO_KP * PROBE_MASS)
-        model, data, plugin = cases.probe_scene(organ, cases.SLIDE_PROBE, dt, top, height=START,
-                                                integrator=integrator, kp=SERVO_KP, kv=kv)
+        model, data, plugin = _servo_probe(organ, dt, top, START, integrator)
     coupling = plugin.organs["organ"].coupling
     damping_note = _explicit_damping_note(model, data, integrator)
     sensor = data.sensor("organ_force").data
@@ -318,6 +316,14 @@ def press_cell(dt, E, nu, integrator=DEFAULT_INTEGRATOR, instrument="servo", tra
     return (row, forces) if trace else row
 
 
+def _servo_probe(organ, dt, top, height, integrator):
+    """The probe on a critically damped position servo (a slide joint), ``height`` (m) above
+    ``top``: ``(model, data, plugin)``."""
+    kv = 2.0 * math.sqrt(SERVO_KP * PROBE_MASS)
+    return cases.probe_scene(organ, cases.SLIDE_PROBE, dt, top, height=height,
+                             integrator=integrator, kp=SERVO_KP, kv=kv)
+
+
 # --------------------------------------------------------------------------------------------
 # strike
 # --------------------------------------------------------------------------------------------
@@ -327,9 +333,7 @@ def strike_cell(dt, E, nu, integrator=DEFAULT_INTEGRATOR):
     """The servo probe launched at 1 m/s into the organ-like body. Returns a row."""
     organ = _organ("body", nu, E)
     i, top = cases.top_point(organ)
-    kv = 2.0 * math.sqrt(SERVO_KP * PROBE_MASS)
-    model, data, plugin = cases.probe_scene(organ, cases.SLIDE_PROBE, dt, top, height=STRIKE_GAP,
-                                            integrator=integrator, kp=SERVO_KP, kv=kv)
+    model, data, plugin = _servo_probe(organ, dt, top, STRIKE_GAP, integrator)
     coupling = plugin.organs["organ"].coupling
     damping_note = _explicit_damping_note(model, data, integrator)
     sensor = data.sensor("organ_force").data
