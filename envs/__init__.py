@@ -22,17 +22,15 @@ In a fresh process (a vector-env worker started with ``spawn``) use the spec
 package first. Every task is a small class on :class:`~mjbem.envs.base.OrganEnv`; its module
 documents the action, observation, reward terms and episode. Offscreen rendering needs
 ``MUJOCO_GL=egl`` (or ``osmesa``) before MuJoCo is first imported; on Linux without a display
-this package sets ``MUJOCO_GL=egl`` when it is unset and MuJoCo is not yet imported.
+this package sets ``MUJOCO_GL`` (EGL, else OSMesa) when it is unset and MuJoCo is not yet
+imported (:func:`mjbem.gl.select_backend`).
 """
 
 from __future__ import annotations
 
-import os
-import sys
+from mjbem.gl import select_backend
 
-if (sys.platform.startswith("linux") and "MUJOCO_GL" not in os.environ and "mujoco" not in sys.modules
-        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))):
-    os.environ["MUJOCO_GL"] = "egl"
+select_backend()        # before anything imports MuJoCo: EGL, else OSMesa, on a headless machine
 
 from mjbem._optional import require  # noqa: E402
 

@@ -8,7 +8,7 @@ same way for every task:
 Control
     One env step is :attr:`OrganEnv.control_dt` = 20 ms of simulated time (``frame_skip``
     MuJoCo steps of the scene's timestep, each with the organ update of
-    :meth:`mjbem.scene.ScenePlugin.step`). Actions are ``Box(-1, 1)``; each instrument maps
+    :meth:`mjbem.plugin.scene.ScenePlugin.step`). Actions are ``Box(-1, 1)``; each instrument maps
     its slice to SI units (:class:`VelocityInstrument`: tip velocity, m/s;
     :class:`JawInstrument`: jaw gap, m). The velocity is integrated on every MuJoCo substep
     (the instrument moves smoothly) and the instrument is kept inside the task's workspace box.
@@ -25,7 +25,7 @@ Observation
     under ``"pixels"``. Entries are clipped to the bounds of the space.
 Reset
     ``reset(seed=...)`` restores MuJoCo and every organ to rest exactly
-    (:meth:`mjbem.scene.ScenePlugin.reset`), then samples the task from the seed: target,
+    (:meth:`mjbem.plugin.scene.ScenePlugin.reset`), then samples the task from the seed: target,
     instrument start, and (``randomize_material=True``) each organ's material within the
     paper's ranges (:class:`MaterialRanges`; Young's modulus rescales the compliance for free,
     the Poisson ratio is kept). The same seed gives the same episode bit for bit.
@@ -102,7 +102,7 @@ class MaterialRanges:
         Pa; paper 100-110 kPa. Free to vary: the compliance is rescaled by ``1 / E``.
     stiffness : (float, float)
         Spring stiffness per unit particle mass (1/s^2); the paper's 0.2-0.6 read in units of
-        :data:`mjbem.material.PAPER_TIME_UNIT` (0.1 s): 20-60 1/s^2.
+        :data:`mjbem.organ.material.PAPER_TIME_UNIT` (0.1 s): 20-60 1/s^2.
     damping : (float, float)
         Spring damping per unit particle mass (1/s); paper 0.3-0.8: 3-8 1/s.
 
@@ -402,7 +402,7 @@ class OrganEnv(gym.Env):
                  scene: str | None = None, **task_kwargs: Any):
         import mujoco
 
-        from mjbem.scene import load_scene
+        from mjbem.plugin.scene import load_scene
 
         from .scenes import task_spec
 

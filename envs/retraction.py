@@ -41,7 +41,7 @@ import dataclasses
 
 import numpy as np
 
-from mjbem.episode import border_point, grasp_site
+from mjbem.organ.sites import border_point, grasp_site
 
 from .base import (JawInstrument, OrganEnv, OrganEnvOptions, SafetyReward, VelocityInstrument,
                    _positive, reward_weights)
@@ -237,7 +237,7 @@ class RetractionEnv(OrganEnv):
 
     def _grasp_site(self, target):
         """The border point for a target and the grasper's hinge position to grasp it
-        (:func:`mjbem.episode.grasp_site`, jaws fully open)."""
+        (:func:`mjbem.organ.sites.grasp_site`, jaws fully open)."""
         gap = JawInstrument.gap_for(self.instruments[1], 1.0)
         return grasp_site(self._liver_rest, self._liver_free, target[0], gap)
 

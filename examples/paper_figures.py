@@ -11,10 +11,10 @@ least viscous organ.
 
 The spring parameters are given in SI, per unit particle mass (``k`` in 1/s^2, ``d`` in 1/s); the
 paper's dimensionless values map to them with a 0.1 s time unit (``k = k_paper / 0.01 s^2``,
-``d = d_paper / 0.1 s``; see :mod:`mjbem.material`). The organ is ``models/kidney`` (held at its
+``d = d_paper / 0.1 s``; see :mod:`mjbem.organ.material`). The organ is ``models/kidney`` (held at its
 hilum and posterior surface) when that folder has been built (``python -m mjbem.models``), else
-:func:`mjbem.shapes.organ_like` (a 15 cm kidney-like body) through
-:func:`mjbem.surfaces.from_mesh`, lying on a support (its lowest 15 % held). It is pressed on
+:func:`mjbem.surfaces.shapes.organ_like` (a 15 cm kidney-like body) through
+:func:`mjbem.surfaces.build.from_mesh`, lying on a support (its lowest 15 % held). It is pressed on
 its top, straight down.
 
 Usage::
@@ -35,9 +35,9 @@ import time
 import numpy as np
 
 from mjbem._optional import require
-from mjbem.material import Material
-from mjbem.organ import Organ
-from mjbem.shapes import organ_like
+from mjbem.organ.material import Material
+from mjbem.organ.organ import Organ
+from mjbem.surfaces.shapes import organ_like
 
 #: Organ length (m) and the fraction of its height, from the bottom, that is held (it lies on a
 #: support, like the kidney under the liver's edge in the paper's Fig. 11).
@@ -65,10 +65,10 @@ def long_axis(points) -> int:
 
 
 def test_body(frequency: int, coarse_vertices: int, particle_density: float) -> Organ:
-    """:func:`mjbem.shapes.organ_like` through :func:`mjbem.surfaces.from_mesh`, lying on a
+    """:func:`mjbem.surfaces.shapes.organ_like` through :func:`mjbem.surfaces.build.from_mesh`, lying on a
     support (its lowest :data:`HELD_FRACTION` of height held)."""
     trimesh = require("trimesh", "render")
-    from mjbem.surfaces import from_mesh
+    from mjbem.surfaces.build import from_mesh
 
     v, f = organ_like(frequency, SIZE)
     surfaces = from_mesh(trimesh.Trimesh(v, f, process=False), coarse_vertices=coarse_vertices,

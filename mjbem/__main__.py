@@ -1,106 +1,70 @@
-"""The main job: ``python -m mjbem``.
+"""Command line of the main job: ``python -m mjbem`` (see ``--help``).
 
-Runs the scripted press-and-grasp episode on the liver scene (:mod:`mjbem.episode`: the probe
-presses the liver, the grasper grasps its inferior border, lifts it and lets go), prints the
-force trace summary and the per-step timings, writes the force trace to
-``out/episode_forces.csv`` and the rendered episode to ``out/episode.mp4`` where a GL backend
-exists. ``python -m mjbem --env mjbem/Palpation-v0`` runs one scripted episode of an environment
-instead (:func:`mjbem.envs.episode.run_episode`).
-
-``python -m mjbem --static`` runs the static BEM demo instead: an organ-like body (``shapes.organ_like``,
-10 cm long, ~1200 vertices) held on the quarter of its length with the smallest x, pressed on
-its top by a 1 N point force spread by the pressure mask. It prints the displacement field's
-summary and the timings of the precompute (or cache load) and of the runtime product.
+The main job itself is :mod:`mjbem.episode`; ``--env`` runs one scripted episode of an
+environment instead (:mod:`mjbem.envs.rollout`). The GL backend is chosen here, before anything
+imports MuJoCo (:mod:`mjbem.gl`).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 
-import numpy as np
+from mjbem.gl import select_backend
 
-from . import bem, shapes
-from .mask import PressureMask
+DESCRIPTION = """\
+mjbem's main job: a scripted press-and-grasp episode on the liver scene
+(models/scenes/liver.xml). The probe presses the liver 3 mm and rises; the grasper
+takes the liver's inferior border, lifts it 10 mm and lets go. Prints the force
+trace summary and per-step timings, writes the force trace (CSV, every MuJoCo
+step) and, where MuJoCo can render offscreen, a video with the force plot beside
+it."""
 
-YOUNG_MODULUS = 1.0e5  # Pa, porcine liver (Zhu & Gu 2012)
-POISSON_RATIO = 0.48
-FORCE = np.array([0.0, 0.0, -1.0])  # N, pressing down on the top
-MASK_SCALE = 0.02  # neighbours / vertices, the paper's range 0.01-0.05
+EPILOG = """\
+rendering: MuJoCo reads MUJOCO_GL when it is first imported. When it is unset and
+there is no display, mjbem picks EGL (libegl1), else OSMesa (libosmesa6), and
+prints which. Set MUJOCO_GL=egl, osmesa or glfw yourself to choose.
+
+environments (--env): {envs}"""
 
 
-def run(frequency: int = 11, out=None) -> dict:
-    """Build (or load) the operator, press the body once, print and return the summary."""
-    out = sys.stdout if out is None else out
-    vertices, faces = shapes.organ_like(frequency)
-    x = vertices[:, 0]
-    fixed = shapes.held_end(vertices)
-    start = time.perf_counter()
-    compliance = bem.Compliance.build(vertices, faces, fixed, YOUNG_MODULUS, POISSON_RATIO)
-    build_s = time.perf_counter() - start
-    mask = PressureMask(vertices, faces, scale=MASK_SCALE, exclude=fixed)
-    # The free vertex highest on the body's far half: where a probe would press.
-    far = ~fixed & (x > np.median(x))
-    tip = np.flatnonzero(far)[np.argmax(vertices[far, 2])]
-    indices, forces = mask.spread(np.array([tip]), FORCE[None])
-    u = compliance.displacement(forces, indices=indices)
-    start = time.perf_counter()
-    repeats = 1000
-    for _ in range(repeats):
-        spread = mask.spread(np.array([tip]), FORCE[None])
-        compliance.free_displacement(*spread)
-    step_us = (time.perf_counter() - start) / repeats * 1e6
-    magnitude = np.linalg.norm(u, axis=1)
-    summary = {
-        "vertices": len(vertices),
-        "fixed": int(fixed.sum()),
-        "loaded": len(indices),
-        "max_displacement_m": float(magnitude.max()),
-        "tip_displacement_m": u[tip].copy(),
-        "stiffness_N_per_m": float(np.linalg.norm(FORCE) / -u[tip, 2]),
-        "build_s": build_s,
-        "step_us": step_us,
-    }
-    timings = compliance.timings
-    how = (f"assembled in {timings['assembly_s']:.2f} s, solved in {timings['solve_s']:.2f} s"
-           if timings else "loaded from the cache")
-    print(f"mjbem static demo: organ-like body, {len(vertices)} vertices, {fixed.sum()} held; "
-          f"E = {YOUNG_MODULUS / 1e3:g} kPa, nu = {POISSON_RATIO}", file=out)
-    print(f"compliance operator: {compliance.nbytes / 1e6:.1f} MB float32, {how} "
-          f"({build_s:.2f} s in all)", file=out)
-    print(f"load: {np.linalg.norm(FORCE):g} N at vertex {tip} {np.round(vertices[tip] * 1e3, 1)} mm, "
-          f"spread over {len(indices)} vertices (mask scale {MASK_SCALE})", file=out)
-    print(f"displacement under the load: {np.round(u[tip] * 1e3, 3)} mm "
-          f"(local stiffness {summary['stiffness_N_per_m']:.0f} N/m)", file=out)
-    print(f"largest displacement: {magnitude.max() * 1e3:.3f} mm at vertex {int(magnitude.argmax())}; "
-          f"mean over free vertices {magnitude[~fixed].mean() * 1e3:.3f} mm; held vertices "
-          f"{magnitude[fixed].max():.1e} m", file=out)
-    print(f"runtime step (mask + BEM product over {len(indices)} loaded vertices): {step_us:.1f} us", file=out)
-    return summary
+def _env_ids() -> str:
+    try:
+        from mjbem.envs import ENVIRONMENTS
+    except ImportError:
+        return "install the gym extra to list them: pip install 'mjbem[gym]'"
+    return ", ".join(sorted(ENVIRONMENTS))
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m mjbem", description=DESCRIPTION,
+                                epilog=EPILOG.format(envs=_env_ids()),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default=None, metavar="ID",
+                   help="run one scripted episode of this Gymnasium environment instead")
+    p.add_argument("--seed", type=int, default=0,
+                   help="with --env: the reset seed (draws the target, the start and the "
+                        "material); default 0")
+    p.add_argument("--video", default="out/episode.mp4", metavar="PATH",
+                   help="MP4 to write (default out/episode.mp4; '' for none)")
+    p.add_argument("--trace", default="out/episode_forces.csv", metavar="PATH",
+                   help="main job: force trace CSV (default out/episode_forces.csv)")
+    return p
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mjbem", description=__doc__.splitlines()[0])
-    parser.add_argument("--static", action="store_true", help="the static BEM demo, no MuJoCo")
-    parser.add_argument("--frequency", type=int, default=11,
-                        help="static demo: geodesic frequency (10 m^2 + 2 vertices)")
-    parser.add_argument("--env", default=None,
-                        help="run one scripted episode of this environment id instead")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--video", default="out/episode.mp4", help="episode: MP4 path ('' for none)")
-    args = parser.parse_args(argv)
-    if args.static:
-        run(args.frequency)
-        return 0
+    args = parser().parse_args(argv)
+    backend = select_backend()
     if args.env is not None:
-        from .envs.episode import run_episode
+        from mjbem.envs.rollout import run_episode
 
+        print(f"rendering: {backend}")
         run_episode(args.env, seed=args.seed, video=args.video or None)
         return 0
-    from .episode import run_press_and_grasp
+    from mjbem.episode import run_press_and_grasp
 
-    run_press_and_grasp(video=args.video or None)
+    print(f"rendering: {backend}")
+    run_press_and_grasp(video=args.video or None, trace=args.trace)
     return 0
 
 

@@ -27,7 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Script", "run_press_and_grasp", "grasp_site", "border_point"]
+from mjbem.organ.sites import grasp_site
+
+__all__ = ["Script", "run_press_and_grasp"]
 
 #: Probe descent and press speed (m/s), depth beyond first contact (m), hold (s).
 DESCENT_SPEED = 0.05
@@ -38,8 +40,6 @@ PRESS_HOLD = 0.4
 #: jaws reach over the liver's inferior border (m), approach speed (m/s), closing time (s), lift
 #: (m) and its speed (m/s), holds (s), recovery after release (s).
 JAW_OPEN = 0.015
-JAW_LENGTH = 0.02
-GRASP_DEPTH = 0.006
 ADVANCE_SPEED = 0.05
 CLOSE_TIME = 0.25
 LIFT = 0.01
@@ -50,46 +50,6 @@ RECOVERY = 0.6
 FPS = 30
 
 
-def border_point(vertices, free, x: float) -> np.ndarray:
-    """The free vertex of least y (an organ's inferior border, y being cranial) within 1 cm
-    of ``x`` (m): ``(3,)``.
-
-    Parameters
-    ----------
-    vertices : (n, 3) float
-        The organ's coarse vertices (m, world).
-    free : (n,) bool
-        Its free (not held) vertices.
-    x : float
-        Where along x (m).
-    """
-    v = np.asarray(vertices, dtype=float)
-    cand = np.flatnonzero(np.asarray(free, bool) & (np.abs(v[:, 0] - x) < 0.01))
-    if not cand.size:
-        raise ValueError(f"no free vertex within 1 cm of x = {x:.3f} m")
-    return v[cand[np.argmin(v[cand, 1])]]
-
-
-def grasp_site(vertices, free, x: float, gap: float) -> tuple[np.ndarray, np.ndarray]:
-    """Where a parallel-jaw grasper approaching along +y grasps an organ's inferior border.
-
-    The jaws (``JAW_LENGTH`` long, opened to ``gap``, the fixed jaw below) are centred on the
-    border's mid-height near ``x`` and reach ``GRASP_DEPTH`` over it.
-
-    Returns
-    -------
-    border : (3,) float
-        The border point (:func:`border_point`), m.
-    hinge : (3,) float
-        The grasper's origin there (the fixed jaw's inner face at the shaft end), m.
-    """
-    v = np.asarray(vertices, dtype=float)
-    border = border_point(v, free, x)
-    slab = (np.abs(v[:, 0] - border[0]) < 0.006) & (v[:, 1] <= border[1] + GRASP_DEPTH)
-    mid = 0.5 * (v[slab, 2].min() + v[slab, 2].max())
-    return border, np.array([border[0], border[1] + GRASP_DEPTH - JAW_LENGTH, mid - 0.5 * gap])
-
-
 @dataclass
 class Script:
     """Time-scripted instrument targets for the liver scene (module docstring).
@@ -97,7 +57,7 @@ class Script:
     Parameters
     ----------
     model, data : mujoco.MjModel, mujoco.MjData
-    plugin : mjbem.scene.ScenePlugin
+    plugin : mjbem.plugin.scene.ScenePlugin
     """
 
     model: object
@@ -213,8 +173,8 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
     out = sys.stdout if out is None else out
     import mujoco
 
-    from .models import MODELS_DIR
-    from .scene import load_scene
+    from mjbem.models import MODELS_DIR
+    from mjbem.plugin.scene import load_scene
 
     scene = Path(scene) if scene is not None else MODELS_DIR / "scenes" / "liver.xml"
     model, data, plugin = load_scene(scene)
@@ -224,7 +184,7 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
 
     render, why = False, "no video asked"
     if video is not None:
-        from .envs.video import gl_available
+        from mjbem.envs.video import gl_available
 
         render, why = gl_available()
     renderer = mujoco.Renderer(model, height, width) if render else None
@@ -264,7 +224,7 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
     written_trace = _write_trace(trace, times, probe, grasper, grasped, phases)
     written_video = None
     if frames:
-        from .envs.video import ForcePanel, side_by_side, write_video
+        from mjbem.envs.video import ForcePanel, side_by_side, write_video
 
         total = np.linalg.norm(probe, axis=1) + np.linalg.norm(grasper, axis=1)
         panel = ForcePanel(np.r_[0.0, times[::frame_every]], np.r_[0.0, total[::frame_every]],

@@ -9,8 +9,10 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from mjbem import bem, shapes
-from mjbem.verification import kelvin_problem
+from mjbem.bem import operator as bem
+
+from mjbem.surfaces import shapes
+from mjbem.reference.manufactured import kelvin_problem
 
 E = 1.0e5  # Pa
 POISSON_RATIOS = (0.0, 0.3, 0.45, 0.49, 0.5)
@@ -167,7 +169,7 @@ def test_cache_is_keyed_without_young_modulus(compliance, monkeypatch):
 
 
 def test_corrupt_cache_is_reported_and_recomputed(compliance):
-    from mjbem import cache
+    from mjbem.bem import cache
 
     vertices, faces, fixed = compliance.vertices, compliance.faces, compliance.fixed
     key = cache.cache_key("compliance", bem.METHOD_VERSION, bem.STORAGE_VERSION, vertices, faces,
@@ -203,8 +205,8 @@ def test_near_and_singular_integration_is_converged(monkeypatch):
 
 def test_compiled_integrals_match_numpy_kernels():
     """The fused compiled quadrature against the NumPy Kelvin kernels on one face."""
-    from mjbem import quadrature
-    from mjbem.kelvin import displacement_kernel, traction_kernel
+    from mjbem.bem import quadrature
+    from mjbem.bem.kelvin import displacement_kernel, traction_kernel
 
     vertices, faces, _ = body("sphere", 2)
     n = len(vertices)

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from mjbem import bem, shapes
+from mjbem.bem import operator as bem
+
+from mjbem.surfaces import shapes
 
 E, NU = 1.0e5, 0.45
 

@@ -7,8 +7,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from mjbem import cache
-from mjbem.cache import CacheWarning
+from mjbem.bem import cache
+from mjbem.bem.cache import CacheWarning
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""Conforming, graded BEM meshes (mjbem.conform) on a sphere with analytic held regions.
+"""Conforming, graded BEM meshes (mjbem.surfaces.conform) on a sphere with analytic held regions.
 
 The body is a unit-radius-scaled icosphere (trimesh, 5 subdivisions: 10242 vertices, edges of
 ~1.2 % of the radius), its "fine surface". Held: the cap ``x > 0.3 R``, exact area
@@ -18,9 +18,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mjbem import conform
-from mjbem.meshcheck import check_surface
-from mjbem.models import held_points
+from mjbem.surfaces import conform
+from mjbem.surfaces.meshcheck import check_surface
+from mjbem.surfaces.held import held_points
 
 trimesh = pytest.importorskip("trimesh")
 
@@ -42,7 +42,7 @@ def coarse():
 
 
 def _normals(v, f):
-    from mjbem.surfaces import _vertex_normals
+    from mjbem.surfaces.build import _vertex_normals
 
     n = _vertex_normals(v, f)
     return n / np.linalg.norm(n, axis=1, keepdims=True)

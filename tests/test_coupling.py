@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mjbem.coupling import (
+from mjbem.plugin.coupling import (
     ContactPoints,
     MaskedCompliance,
     implicit_forces,
@@ -140,7 +140,7 @@ def test_line_interval_matches_sampling(kind):
 
 @pytest.mark.parametrize("kind", sorted(_SIZES))
 def test_compiled_geometry_matches_numpy(kind):
-    from mjbem.coupling import _line_interval_fast, _outward_normal_fast, outward_normal
+    from mjbem.plugin.coupling import _line_interval_fast, _outward_normal_fast, outward_normal
 
     rng = np.random.default_rng(10 + kind)
     size = np.array(_SIZES[kind])
@@ -159,7 +159,7 @@ def test_compiled_geometry_matches_numpy(kind):
 def test_compiled_winding_number_matches_numpy():
     """The compiled inside test of the onset check (winding number of the rest surface) against
     the same formula in NumPy, for points inside, outside and near the surface."""
-    from mjbem.coupling import _compiled_geometry
+    from mjbem.plugin.coupling import _compiled_geometry
 
     organ = organ_like_organ(frequency=5)
     v = np.asarray(organ.surfaces.coarse.vertices)
@@ -399,7 +399,7 @@ def test_1000_N_push_stays_bounded_and_finite():
     pushes back 1000 N; nothing rings, nothing is NaN."""
     import mujoco
 
-    from mjbem.scene import load_scene
+    from mjbem.plugin.scene import load_scene
 
     organ = organ_like_organ(1e6, held="bottom")
     dt = 0.002
@@ -479,7 +479,7 @@ def test_grasp_drags_the_surface_and_release_recovers():
     OPEN, SQUEEZE = 0.015, 0.009                           # jaw gaps (m), flap 12 mm
     import mujoco
 
-    from mjbem.scene import load_scene
+    from mjbem.plugin.scene import load_scene
 
     organ = plate_organ(100e3)
     dt = 0.002
@@ -540,7 +540,7 @@ def _grasper_on_plate(dt, integrator="implicitfast"):
     of a 6 mm plate (100 kPa); returns ``model, data, plugin, coupling``."""
     import mujoco
 
-    from mjbem.scene import load_scene
+    from mjbem.plugin.scene import load_scene
 
     organ = plate_organ(100e3)
     xml = GRASPER.format(dt=dt, file=GRASPER_FILE).replace('"implicitfast"', f'"{integrator}"')
@@ -686,7 +686,7 @@ SOAK_PERIOD = 2.0     # s: press, let go, grasp and lift, let go
 def soak_scene():
     import mujoco
 
-    from mjbem.scene import load_scene
+    from mjbem.plugin.scene import load_scene
 
     root = Path(__file__).resolve().parents[1] / "models" / "instruments"
     xml = SOAK.format(grasper=root / "grasper.xml", probe=root / "probe.xml")

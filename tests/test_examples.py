@@ -25,10 +25,9 @@ def test_paper_figures(tmp_path, monkeypatch):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_static_demo(capsys):
-    from mjbem.__main__ import run
-
-    summary = run(frequency=5)
+def test_static_demo(capsys, monkeypatch):
+    module = run_example("static_press.py", monkeypatch=monkeypatch)
+    summary = module["run"](frequency=5)
     out = capsys.readouterr().out
     assert "static demo" in out and "runtime step" in out
     assert summary["max_displacement_m"] > 0
@@ -150,7 +149,7 @@ def test_main_episode(tmp_path, capsys):
 def test_env_episode(tmp_path, capsys):
     """``python -m mjbem --env ID``: one scripted palpation episode, its video where GL exists."""
     pytest.importorskip("gymnasium")
-    from mjbem.envs.episode import run_episode
+    from mjbem.envs.rollout import run_episode
 
     result = run_episode("mjbem/Palpation-v0", seed=0, video=tmp_path / "episode.mp4")
     out = capsys.readouterr().out

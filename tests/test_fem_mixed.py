@@ -1,4 +1,4 @@
-"""The mixed Taylor-Hood P2-P1 elasticity solver (mjbem.fem_mixed), up to nu = 0.5.
+"""The mixed Taylor-Hood P2-P1 elasticity solver (mjbem.reference.taylor_hood), up to nu = 0.5.
 
 Tolerances, and why:
 - A linear displacement field with a constant pressure is in the (isoparametric) P2-P1 space, so
@@ -25,9 +25,9 @@ import pytest
 pytest.importorskip("skfem")
 pytest.importorskip("tetgen")
 
-from mjbem import fem_reference as fr  # noqa: E402
-from mjbem.fem_mixed import solve_elasticity_mixed  # noqa: E402
-from mjbem.kelvin import point_force_field  # noqa: E402
+from mjbem.reference import fem as fr  # noqa: E402
+from mjbem.reference.taylor_hood import solve_elasticity_mixed  # noqa: E402
+from mjbem.bem.kelvin import point_force_field  # noqa: E402
 
 SOURCE = np.array([0.09, 0.03, 0.02])
 FORCE = np.array([0.3, -0.5, 0.8])

@@ -1,4 +1,4 @@
-"""The organ benchmark (mjbem.fem_organ): the problem's definition and its FEM reference.
+"""The organ benchmark (mjbem.reference.organ_patch): the problem's definition and its FEM reference.
 
 Tolerances, and why:
 - The held set of the stored coarse mesh is the model's own (same rule, same normals): exact.
@@ -9,9 +9,9 @@ Tolerances, and why:
   is finite and converging: the change between them is below 8 % (measured 6.0 % on the kidney,
   1.3 % on the liver, at the stored coarse vertices), and the
   graded default level is within ~0.3 % of a much finer solution (docstring of
-  mjbem.fem_organ.reference_displacement).
+  mjbem.reference.organ_patch.reference_displacement).
 - BEM at ~800 coarse vertices of the kidney against the quick reference (level 1), on the
-  conforming mesh (``coarse_surface(800)``, mjbem.conform: edges follow the held region's
+  conforming mesh (``coarse_surface(800)``, mjbem.surfaces.conform: edges follow the held region's
   boundary, held = on it or inside by the fine surface's normals, as the FEM decides): measured
   7.0 % (6.3 % against the default level 2; 3.3-4.1 % at 1200 vertices). On the plain
   vertex-held mesh (``conforming=False``) it is 12.5 % (12.2 %): there the held region's edge
@@ -29,8 +29,8 @@ import pytest
 pytest.importorskip("skfem")
 pytest.importorskip("tetgen")
 
-from mjbem import fem_organ as fo  # noqa: E402
-from mjbem.fem_reference import relative_l2  # noqa: E402
+from mjbem.reference import organ_patch as fo  # noqa: E402
+from mjbem.reference.fem import relative_l2  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +123,7 @@ def test_reference_displacement_scales_and_caches(kidney, quick_solutions):
 
 
 def test_bem_on_the_kidney_against_the_quick_reference(kidney, quick_solutions):
-    from mjbem.bem import Compliance
+    from mjbem.bem.operator import Compliance
 
     v, f, fixed = kidney.coarse_surface(800)  # conforming mesh
     forces = kidney.nodal_forces(v, f, fixed)

@@ -1,4 +1,4 @@
-"""The FEM reference (mjbem.fem_reference) at small size: exact solutions and the benchmark's sanity.
+"""The FEM reference (mjbem.reference.fem) at small size: exact solutions and the benchmark's sanity.
 
 Tolerances, and why:
 - Linear displacement fields are in the isoparametric P2 space, so with their exact Dirichlet data
@@ -18,9 +18,9 @@ import pytest
 pytest.importorskip("skfem")
 pytest.importorskip("tetgen")
 
-from mjbem import fem_reference as fr  # noqa: E402
-from mjbem.kelvin import point_force_field  # noqa: E402
-from mjbem.shapes import geodesic_sphere, organ_like, organ_map  # noqa: E402
+from mjbem.reference import fem as fr  # noqa: E402
+from mjbem.bem.kelvin import point_force_field  # noqa: E402
+from mjbem.surfaces.shapes import geodesic_sphere, organ_like, organ_map  # noqa: E402
 
 
 # A displacement gradient with all components non-zero (strain ~1e-3) and a translation.
@@ -252,7 +252,7 @@ def test_reference_displacement_scales_with_modulus_and_caches(small_solution, t
     problem, sol = small_solution
     points = problem.surface(5)[0]
     monkeypatch.setenv("MJBEM_CACHE_DIR", str(tmp_path))
-    from mjbem import cache
+    from mjbem.bem import cache
 
     cache.store(fr._cache_key(problem, 0.3, 0, 4),
                 {"facet_points": sol.facet_points, "facet_u": sol.facet_u}, sol.meta)
@@ -286,7 +286,7 @@ def graded_reference(tmp_path_factory):
 
 
 def _bem_error(problem, sol, vertices, faces, nu=0.3):
-    from mjbem import bem
+    from mjbem.bem import operator as bem
 
     fixed = problem.clamped(vertices)
     u_bem, _ = bem.solve_mixed(vertices, faces, fixed, np.zeros_like(vertices),

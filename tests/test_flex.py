@@ -13,7 +13,7 @@ pytest.importorskip("mujoco")
 pytest.importorskip("tetgen")
 
 from mjbem.bench import flex  # noqa: E402
-from mjbem.fem_organ import OrganPatchProblem  # noqa: E402
+from mjbem.reference.organ_patch import OrganPatchProblem  # noqa: E402
 
 N = 100
 E, NU = 1.0e5, 0.45

@@ -91,7 +91,7 @@ def test_reference_force_reproduces_the_indentation_through_the_organ():
     mesh spacing ~8 mm). Tolerance 1e-6 relative: the NNLS solve is exact, the rest is float
     round-off."""
     from mjbem.bench import cases
-    from mjbem.coupling import ContactPoints
+    from mjbem.plugin.coupling import ContactPoints
 
     organ = cases.organ_like_organ(100e3, frequency=5)
     s = organ.surfaces

@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mjbem.interp import (
+from mjbem.surfaces.interp import (
     MAX_NEIGHBOURS,
     barycentric_map,
     kernel_map,
     spiky_kernel,
 )
-from mjbem.shapes import organ_like
-from mjbem.surfaces import _vertex_normals, sample_particles
+from mjbem.surfaces.shapes import organ_like
+from mjbem.surfaces.build import _vertex_normals, sample_particles
 
 #: Round-off allowance for maps that are exact in exact arithmetic (relative to the field size).
 EXACT = 1e-12

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from mjbem.kelvin import displacement_kernel, point_force_field, shear_modulus, traction_kernel
+from mjbem.bem.kelvin import displacement_kernel, point_force_field, shear_modulus, traction_kernel
 
 # Central differences with step H at distances r >= 0.5 m: truncation ~(H/r)^2 <= 4e-8 of the
 # gradient, round-off ~eps/H ~ 1e-12. Hooke's law multiplies the trace error by
@@ -61,7 +61,7 @@ def test_navier_equilibrium_and_symmetry():
     np.testing.assert_allclose(displacement_kernel(-d, nu), U, rtol=1e-14)
     # Net traction over a closed sphere around the source balances the unit point force:
     # integral of p*_lk over a sphere enclosing x equals -delta_lk (a sphere not enclosing x: 0).
-    from mjbem.shapes import geodesic_sphere
+    from mjbem.surfaces.shapes import geodesic_sphere
 
     v, f = geodesic_sphere(24, radius=1.0)
     c = v[f].mean(axis=1)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from mjbem.mask import SUPPORT_WIDTHS, PressureMask, vertex_adjacency
-from mjbem.shapes import geodesic_sphere, organ_like
+from mjbem.bem.mask import SUPPORT_WIDTHS, PressureMask, vertex_adjacency
+from mjbem.surfaces.shapes import geodesic_sphere, organ_like
 
 # Weights are normalized per column; sums of a few hundred float64 terms carry ~1e-15 error.
 CONSERVATION_TOL = 1e-12

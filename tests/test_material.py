@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from mjbem.material import PAPER_TIME_UNIT, Material
+from mjbem.organ.material import PAPER_TIME_UNIT, Material
 
 
 def test_default_is_porcine_liver():

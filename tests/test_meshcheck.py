@@ -5,8 +5,8 @@ import time
 import numpy as np
 import pytest
 
-from mjbem import meshcheck as mc
-from mjbem.shapes import geodesic_sphere, organ_like
+from mjbem.surfaces import meshcheck as mc
+from mjbem.surfaces.shapes import geodesic_sphere, organ_like
 
 
 @pytest.fixture(scope="module")

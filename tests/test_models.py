@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from mjbem import models
-from mjbem.meshcheck import check_surface, signed_volume
+from mjbem.organ import anatomy
+from mjbem.surfaces.meshcheck import check_surface, signed_volume
 
 #: Material ranges of Zhu & Gu (2012), Table 1 (porcine liver and kidney), in SI units.
 E_RANGE = (100e3, 110e3)
@@ -22,25 +23,25 @@ SHIPPED = {"liver": 1200, "kidney": 800}
 def small(tmp_path_factory):
     out = tmp_path_factory.mktemp("models")
     start = time.perf_counter()
-    assert models.main(["--small", "--out", str(out)]) == 0
+    assert anatomy.main(["--small", "--out", str(out)]) == 0
     return out, time.perf_counter() - start
 
 
 def test_small_build_is_quick_and_complete(small):
     out, seconds = small
     assert seconds < 30.0
-    for name in models.ORGANS:
+    for name in anatomy.ORGANS:
         for file in ("organ.json", "surfaces.npz", "volume.npz", "coarse.obj", "README.md"):
             assert (out / name / file).is_file()
 
 
-@pytest.mark.parametrize("name", sorted(models.ORGANS))
+@pytest.mark.parametrize("name", sorted(anatomy.ORGANS))
 def test_small_models_load_valid(small, name):
     model = models.load(small[0] / name)
     s = model.surfaces
     for mesh in (s.fine, s.coarse):
         check_surface(mesh.vertices, mesh.faces)
-    assert s.coarse_quality.n_vertices == models.ORGANS[name].small_coarse_vertices
+    assert s.coarse_quality.n_vertices == anatomy.ORGANS[name].small_coarse_vertices
     assert s.min_angle_deg > 20.0
     assert signed_volume(s.coarse.vertices, s.coarse.faces) == pytest.approx(s.fine_quality.volume, rel=0.03)
     assert 0 < model.fixed.sum() < 0.5 * model.fixed.size
@@ -145,7 +146,7 @@ def test_fixed_rule_kinds():
 
 def test_unknown_organ_and_missing_folder(tmp_path):
     with pytest.raises(ValueError, match="unknown organ"):
-        models.synthetic_volume("spleen")
+        anatomy.synthetic_volume("spleen")
     with pytest.raises(FileNotFoundError, match="python -m mjbem.models"):
         models.load("liver", root=tmp_path)
 
@@ -190,7 +191,7 @@ def test_models_dir_is_the_source_folder_in_a_checkout():
 
 def test_held_points_matches_fixed_vertices_and_checks_shapes():
     m = models.load("kidney")
-    from mjbem.surfaces import _vertex_normals
+    from mjbem.surfaces.build import _vertex_normals
 
     v, f = m.surfaces.coarse.vertices, m.surfaces.coarse.faces
     held = models.held_points(v, _vertex_normals(v, f), m.meta["fixed"]["rule"])
@@ -200,11 +201,11 @@ def test_held_points_matches_fixed_vertices_and_checks_shapes():
 
 
 def test_load_conform_held():
-    # The conforming coarse mesh (mjbem.conform): about the stored vertex count (within the
+    # The conforming coarse mesh (mjbem.surfaces.conform): about the stored vertex count (within the
     # 8 % count tolerance of conforming_mesh, 10 % asserted), a valid surface, and a held set
     # that contains the rule's vertices by the fine surface's normals.
-    from mjbem.meshcheck import check_surface
-    from mjbem.surfaces import _Projector
+    from mjbem.surfaces.meshcheck import check_surface
+    from mjbem.surfaces.build import _Projector
 
     plain = models.load("kidney")
     m = models.load("kidney", conform_held=True)

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from mjbem.bem import Compliance
-from mjbem.interp import kernel_map
-from mjbem.material import Material
-from mjbem.organ import SETTLE_CHECK_INTERVAL, Organ
-from mjbem.shapes import geodesic_sphere
+from mjbem.bem.operator import Compliance
+from mjbem.surfaces.interp import kernel_map
+from mjbem.organ.material import Material
+from mjbem.organ.organ import SETTLE_CHECK_INTERVAL, Organ
+from mjbem.surfaces.shapes import geodesic_sphere
 
 # Tolerances, in one place.
 #: Steady state against the static BEM answer (the issue's figure). The spring error decays as
@@ -481,9 +481,9 @@ def test_bad_construction(surfaces, compliance):
 
 
 def test_on_surfaces_from_mesh():
-    """An OrganSurfaces from mjbem.surfaces (particles at rho = 2, its own render map)."""
-    from mjbem.shapes import organ_like
-    from mjbem.surfaces import from_mesh
+    """An OrganSurfaces from mjbem.surfaces.build (particles at rho = 2, its own render map)."""
+    from mjbem.surfaces.shapes import organ_like
+    from mjbem.surfaces.build import from_mesh
 
     v, f = organ_like(8, 0.15)
     surfaces = from_mesh(trimesh.Trimesh(v, f, process=False), coarse_vertices=100,
@@ -502,7 +502,7 @@ def test_on_surfaces_from_mesh():
 
 def test_from_model(tmp_path):
     pytest.importorskip("skimage")
-    from mjbem.models import build
+    from mjbem.organ.loader import build
 
     build("kidney", tmp_path / "kidney", small=True)
     organ = Organ.from_model(tmp_path / "kidney", cache=False)

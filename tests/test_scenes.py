@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import mjbem
-from mjbem.scene import parse_scene
+from mjbem.plugin.scene import parse_scene
 
 SCENES = sorted((Path(__file__).resolve().parents[1] / "models" / "scenes").glob("*.xml"))
 DURATION = 2.0      # s of random motion

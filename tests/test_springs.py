@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from mjbem.springs import SpringLayer, propagator
+from mjbem.organ.springs import SpringLayer, propagator
 
 # Tolerances, in one place.
 #: The closed-form propagator against scipy's expm (Pade, scaling and squaring), in the scaled

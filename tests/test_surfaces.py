@@ -9,9 +9,9 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from mjbem import surfaces as S
-from mjbem.meshcheck import check_surface, signed_volume
-from mjbem.shapes import organ_like
+from mjbem.surfaces import build as S
+from mjbem.surfaces.meshcheck import check_surface, signed_volume
+from mjbem.surfaces.shapes import organ_like
 
 #: Volumes of the meshes must match the voxel count times the voxel volume this closely.
 VOLUME_RTOL = 0.03

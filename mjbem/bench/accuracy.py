@@ -1,16 +1,16 @@
 """Speed against error on the organ benchmark: mjbem's BEM and the alternatives, one table.
 
-Every method solves :class:`mjbem.fem_organ.OrganPatchProblem` (the liver or kidney held as in
+Every method solves :class:`mjbem.reference.organ_patch.OrganPatchProblem` (the liver or kidney held as in
 its model, a Gaussian patch load) and is scored against the converged fine FEM reference
-(:func:`mjbem.fem_organ.reference_displacement`, quadratic tetrahedra; mixed Taylor-Hood from
+(:func:`mjbem.reference.organ_patch.reference_displacement`, quadratic tetrahedra; mixed Taylor-Hood from
 nu = 0.49): the relative L2 error of the displacement over the free vertices of the method's
 coarse surface, and the cost of one runtime update.
 
 Methods (one row per organ, method, coarse resolution and nu)
     ``"mjbem BEM"``
-        :meth:`mjbem.bem.Compliance.build` on ``problem.coarse_surface(n)``, the conforming mesh
-        graded towards the held region's boundary (:mod:`mjbem.conform`), consistent nodal
-        forces (:meth:`~mjbem.fem_organ.OrganPatchProblem.nodal_forces`). A step is the sparse
+        :meth:`mjbem.bem.operator.Compliance.build` on ``problem.coarse_surface(n)``, the conforming mesh
+        graded towards the held region's boundary (:mod:`mjbem.surfaces.conform`), consistent nodal
+        forces (:meth:`~mjbem.reference.organ_patch.OrganPatchProblem.nodal_forces`). A step is the sparse
         product over the loaded vertices (``Compliance.free_displacement``): the Gaussian is
         truncated where a vertex's nodal force is below :data:`FORCE_CUTOFF` of the peak one
         (the error is of the truncated load; the change it makes is in the row's ``note``).
@@ -39,7 +39,7 @@ Reading the errors
     1200-vertex kidney mesh is 6e-4). On the plain mesh, held where the rule selects its
     vertices with the mesh's own normals, the held region's edge lies up to half an edge from
     the true one, differently at each resolution: 5.6-7.8 % (liver) and 15-16 % (kidney) at
-    1200 vertices, erratic in n. The conforming mesh (:mod:`mjbem.conform`: edges along the
+    1200 vertices, erratic in n. The conforming mesh (:mod:`mjbem.surfaces.conform`: edges along the
     region's boundary, held = on it or inside by the fine surface's normals, as the FEM decides)
     gives 2.5-4.3 % (liver) and 3.3-4.1 % (kidney) at ~1200 vertices for nu = 0.3-0.5 (measured
     against level 2; 2 shared cores). Below ~800 vertices it still varies by a few percent from
@@ -52,7 +52,7 @@ import time
 
 import numpy as np
 
-from . import median_time
+from mjbem.bench import median_time
 
 __all__ = ["speed_vs_error", "RESOLUTIONS", "QUICK_RESOLUTIONS", "POISSON_RATIOS", "FORCE_CUTOFF",
            "YOUNG_MODULUS", "ROW_KEYS", "PLAIN_MESH_RESOLUTION"]
@@ -85,8 +85,8 @@ def _row(organ, method, n, nu, error=np.nan, step_s=np.nan, precompute_s=np.nan,
 
 def _bem_rows(problem, vertices, faces, fixed, forces, reference, nu, *, method="mjbem BEM",
               with_dense=True):
-    from mjbem.bem import Compliance
-    from mjbem.fem_reference import relative_l2
+    from mjbem.bem.operator import Compliance
+    from mjbem.reference.fem import relative_l2
 
     organ, n = problem.organ, len(vertices)
     start = time.perf_counter()
@@ -172,7 +172,7 @@ def _p1_fem(vertices, faces, fixed, nu):
 
 
 def _sparse_fem_row(problem, vertices, faces, fixed, forces, reference, nu):
-    from mjbem.fem_reference import relative_l2
+    from mjbem.reference.fem import relative_l2
 
     organ, n = problem.organ, len(vertices)
     if nu >= 0.5:
@@ -206,7 +206,7 @@ def speed_vs_error(quick: bool = False, organs=("liver", "kidney"), resolutions=
     poisson_ratios : sequence of float
         In (-1, 0.5].
     level : int, optional
-        FEM reference level; default :data:`mjbem.fem_organ.DEFAULT_LEVEL`
+        FEM reference level; default :data:`mjbem.reference.organ_patch.DEFAULT_LEVEL`
         (``QUICK_LEVEL`` when ``quick``).
 
     Returns
@@ -216,7 +216,7 @@ def speed_vs_error(quick: bool = False, organs=("liver", "kidney"), resolutions=
         vertices; NaN with a ``note`` where a method cannot run), ``step_s`` (s),
         ``precompute_s`` (s), ``memory_mb`` (MB).
     """
-    from mjbem import fem_organ
+    from mjbem.reference import organ_patch as fem_organ
 
     if resolutions is None:
         resolutions = QUICK_RESOLUTIONS if quick else RESOLUTIONS

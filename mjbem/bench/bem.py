@@ -1,6 +1,6 @@
 """BEM operator: size, precompute time, runtime product time and error, beside the paper's Table 2.
 
-For each organ-like body (``mjbem.shapes.organ_like``, held on its quarter with the smallest x):
+For each organ-like body (``mjbem.surfaces.shapes.organ_like``, held on its quarter with the smallest x):
 operator size, assembly and solve time, the runtime product for 1, 10 and 50 loaded vertices
 (and what streaming the bytes it reads costs on this machine), the manufactured-solution error
 (Kelvin's point force one body length away) and, where scikit-fem and tetgen are installed, the
@@ -11,7 +11,7 @@ The FEM column is solved on the benchmark's own BEM mesh of about the row's vert
 holds exactly the region the FEM holds) and is refined towards it (the clamp edge is a stress
 singularity). On the row's uniform mesh held at whole vertices, the held region ends up to an
 edge short of the clamp plane and the error stays at 6-7 % (see
-``mjbem.fem_reference.BEM_CLAMP_EDGE_RATIO``).
+``mjbem.reference.fem.BEM_CLAMP_EDGE_RATIO``).
 """
 
 from __future__ import annotations
@@ -21,9 +21,11 @@ import time
 
 import numpy as np
 
-from .. import bem, shapes
-from . import median_time
-from ..verification import kelvin_problem
+from mjbem.bem import operator as bem
+
+from mjbem.surfaces import shapes
+from mjbem.bench import median_time
+from mjbem.reference.manufactured import kelvin_problem
 
 #: Geodesic frequencies: 252, 812, 1212 and 2562 vertices.
 FREQUENCIES = (5, 9, 11, 16)
@@ -80,7 +82,7 @@ def fem_error(n_vertices, nu):
     graded clamp-conforming mesh with the vertex count nearest ``n_vertices``; NaN without the
     FEM's optional dependencies."""
     try:
-        from ..fem_reference import ClampPatchProblem, bem_vs_fem_error
+        from mjbem.reference.fem import ClampPatchProblem, bem_vs_fem_error
 
         import skfem  # noqa: F401
         import tetgen  # noqa: F401

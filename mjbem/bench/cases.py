@@ -23,12 +23,12 @@ import mujoco
 import numpy as np
 import trimesh
 
-from mjbem.interp import kernel_map
-from mjbem.material import Material
+from mjbem.surfaces.interp import kernel_map
+from mjbem.organ.material import Material
 from mjbem.models import MODELS_DIR
-from mjbem.organ import Organ
-from mjbem.scene import load_scene
-from mjbem.shapes import organ_like
+from mjbem.organ.organ import Organ
+from mjbem.plugin.scene import load_scene
+from mjbem.surfaces.shapes import organ_like
 
 __all__ = [
     "organ_like_organ",
@@ -78,7 +78,7 @@ def organ_like_organ(young_modulus=100e3, frequency=7, held="end", **material):
         Icosphere frequency of ``shapes.organ_like`` (7: 492 coarse vertices).
     held : {"end", "bottom"}
     **material
-        Other :class:`mjbem.material.Material` fields over ``Material.porcine_liver()``
+        Other :class:`mjbem.organ.material.Material` fields over ``Material.porcine_liver()``
         (``poisson_ratio``, ``damping``, ...).
     """
     if held not in ("end", "bottom"):
@@ -95,7 +95,7 @@ def organ_like_organ(young_modulus=100e3, frequency=7, held="end", **material):
 
 @functools.lru_cache(maxsize=2)
 def _plate_mesh(size, n_vertices):
-    from mjbem.surfaces import remesh
+    from mjbem.surfaces.build import remesh
 
     box = trimesh.creation.box(extents=size)
     v, f = np.asarray(box.vertices), np.asarray(box.faces)
@@ -111,7 +111,7 @@ def plate_organ(young_modulus=100e3, size=(0.10, 0.06, 0.012), n_vertices=600, m
     topological neighbourhood, which on a plate this thin wraps around the edge onto the other
     face and turns a squeeze between the jaws into forces that cancel.
 
-    ``**material``: other :class:`mjbem.material.Material` fields (``poisson_ratio``, ...)."""
+    ``**material``: other :class:`mjbem.organ.material.Material` fields (``poisson_ratio``, ...)."""
     v, f = _plate_mesh(tuple(size), int(n_vertices))
     fixed = v[:, 0] < -0.5 * size[0] + 0.2 * size[0]
     s = _surfaces(v, f, fixed)
@@ -270,7 +270,7 @@ def reference_force(organ, points, geom_boxes, directions, Xi=None):
 
     Parameters
     ----------
-    organ : mjbem.organ.Organ
+    organ : mjbem.organ.organ.Organ
     points : ContactPoints-like
         ``.rest (p, 3)``, ``.corners (p, 3)``, ``.weights (p, 3)`` (organ frame, m).
     geom_boxes : list of (type, size, pos, mat)
@@ -288,7 +288,7 @@ def reference_force(organ, points, geom_boxes, directions, Xi=None):
     """
     from scipy.optimize import nnls
 
-    from mjbem.coupling import line_interval
+    from mjbem.plugin.coupling import line_interval
 
     if not directions:
         return np.zeros(3)

@@ -11,7 +11,7 @@ import os
 
 import numpy as np
 
-from . import median_time
+from mjbem.bench import median_time
 
 #: The paper's overall time per step for its ~1200-vertex model (Table 2), ms.
 PAPER_OVERALL_MS = 4.17
@@ -59,7 +59,7 @@ def random_contact_step(organ, repeats: int, dt: float = DT):
 
 def main(args) -> int:
     os.environ.setdefault("MJBEM_QUIET", "1")
-    from ..organ import Organ
+    from mjbem.organ.organ import Organ
 
     model, repeats = ("kidney", 200) if args.quick else (args.model, args.repeats)
     organ = Organ.from_model(model, particle_density=args.particle_density, mask_scale=MASK_SCALE)

@@ -98,7 +98,7 @@ def time_env(env_id: str, steps: int, render_steps: int) -> dict:
     """Steps/s (scripted and random actions, no rendering) and 480x480 frames/s of one env."""
     import gymnasium as gym
 
-    from ..envs.policies import scripted_policy
+    from mjbem.envs.policies import scripted_policy
 
     env = gym.make(env_id, render_mode="rgb_array", width=480, height=480)
     u = env.unwrapped
@@ -166,8 +166,8 @@ def _bench_env(env_id: str):
     vector env are replaced), so that the workers press on the organ as in an episode."""
     import gymnasium as gym
 
-    from ..envs import make
-    from ..envs.policies import scripted_policy
+    from mjbem.envs import make
+    from mjbem.envs.policies import scripted_policy
 
     class ScriptedActions(gym.ActionWrapper):
         def __init__(self, env):
@@ -197,7 +197,7 @@ def measure_vector(env_id: str, workers: int, steps: int, context=None) -> dict:
 
     import gymnasium as gym
 
-    from ..cache import cache_dir
+    from mjbem.bem.cache import cache_dir
 
     t0 = time.perf_counter()
     vec = gym.vector.AsyncVectorEnv([functools.partial(_bench_env, env_id)] * workers, context=context)

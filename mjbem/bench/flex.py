@@ -1,7 +1,7 @@
 """MuJoCo's own deformable on the organ benchmark: a tetrahedral flex, same organ, same load.
 
 The alternative a MuJoCo user would pick for a deformable organ is a volumetric ``flexcomp``
-with continuum elasticity. This module builds one for :class:`mjbem.fem_organ.OrganPatchProblem`
+with continuum elasticity. This module builds one for :class:`mjbem.reference.organ_patch.OrganPatchProblem`
 and measures it the way :mod:`mjbem.bench` measures mjbem: the error of the static deformation
 under the patch load against the converged FEM reference, and what a step costs.
 
@@ -150,7 +150,7 @@ def _tet_volumes(nodes, tets):
 def _cached_mesh(organ: str, width: float, p0: float, n_vertices: int) -> FlexMesh:
     import tetgen
 
-    from mjbem.fem_organ import OrganPatchProblem
+    from mjbem.reference.organ_patch import OrganPatchProblem
 
     problem = OrganPatchProblem(organ, width=width, p0=p0)
     v, f, held = problem.coarse_surface(n_vertices)
@@ -173,7 +173,7 @@ def flex_mesh(problem, n_vertices: int) -> FlexMesh:
 
     Parameters
     ----------
-    problem : mjbem.fem_organ.OrganPatchProblem
+    problem : mjbem.reference.organ_patch.OrganPatchProblem
     n_vertices : int
         About this many surface vertices (as the BEM mesh compared with).
     """
@@ -494,7 +494,7 @@ def _reference(problem, poisson_ratio, points, young_modulus, quick=False):
     """The converged FEM reference at ``points`` (m), or ``None`` where it is not available
     (quick: the reference's quick level)."""
     try:
-        from mjbem import fem_organ
+        from mjbem.reference import organ_patch as fem_organ
         reference_displacement = fem_organ.reference_displacement
     except (ImportError, AttributeError):
         return None
@@ -516,7 +516,7 @@ def flex_static(problem, n_vertices: int, young_modulus: float, poisson_ratio: f
 
     Parameters
     ----------
-    problem : mjbem.fem_organ.OrganPatchProblem
+    problem : mjbem.reference.organ_patch.OrganPatchProblem
     n_vertices : int
         Surface vertices (about; as ``problem.coarse_surface(n_vertices)``).
     young_modulus : float
@@ -536,7 +536,7 @@ def flex_static(problem, n_vertices: int, young_modulus: float, poisson_ratio: f
     find_stable : bool
         Also bisect the largest stable timestep (:func:`stable_timestep`, same model).
     reference : bool or (n, 3) array
-        Compare with :func:`mjbem.fem_organ.reference_displacement` (True), with the given
+        Compare with :func:`mjbem.reference.organ_patch.reference_displacement` (True), with the given
         reference displacement at the surface vertices, or not at all (False).
 
     Returns
@@ -601,7 +601,7 @@ def flex_static(problem, n_vertices: int, young_modulus: float, poisson_ratio: f
         ref = _reference(problem, poisson_ratio, mesh.nodes[:n], young_modulus, quick) if reference is True \
             else np.asarray(reference, dtype=float)
         if ref is None:
-            notes.append("no FEM reference available (mjbem.fem_organ.reference_displacement)")
+            notes.append("no FEM reference available (mjbem.reference.organ_patch.reference_displacement)")
     _apply_load(model, data, mesh)
     caps = dict(max_steps=3000, max_wall=15.0) if quick else dict(max_steps=50000, max_wall=120.0)
     run = settle(model, data, mesh, omega_1=lin.omega_1, u_scale=u_scale,
@@ -692,7 +692,7 @@ def stable_timesteps(problem=None, n_vertices: int = MATRIX_VERTICES,
     :func:`stable_timestep`), the load scaled to the same strain at every E as in
     :func:`flex_hard_cases`. Rows: ``young_modulus, poisson_ratio, integrator,
     stable_timestep, bounded_timestep, bound_2_over_omega_max`` (s), ``n_vertices``, ``note``."""
-    from mjbem.fem_organ import OrganPatchProblem
+    from mjbem.reference.organ_patch import OrganPatchProblem
 
     problem = OrganPatchProblem("liver") if problem is None else problem
     base_mesh = flex_mesh(problem, n_vertices)
@@ -745,7 +745,7 @@ def flex_hard_cases(quick: bool = False, *, organ: str = "liver",
     """
     import mujoco
 
-    from mjbem.fem_organ import OrganPatchProblem
+    from mjbem.reference.organ_patch import OrganPatchProblem
 
     problem = OrganPatchProblem(organ)
     timesteps, youngs, nus = MATRIX_TIMESTEPS, MATRIX_YOUNG, MATRIX_POISSON
@@ -829,7 +829,7 @@ def flex_rows(quick: bool = False, organs=("liver", "kidney"), resolutions=None,
         (this run), ``mujoco_poisson`` (what MuJoCo ran), ``error_history``, ``integrator``,
         ``n_nodes``, ``nv``, ``note``.
     """
-    from mjbem.fem_organ import OrganPatchProblem
+    from mjbem.reference.organ_patch import OrganPatchProblem
 
     if quick:
         organs, poisson_ratios = organs[:1], tuple(p for p in poisson_ratios if p in (0.45, 0.5)) or poisson_ratios[:1]

@@ -60,7 +60,7 @@ import time
 import mujoco
 import numpy as np
 
-from . import cases
+from mjbem.bench import cases
 
 __all__ = [
     "TIMESTEPS",
@@ -195,7 +195,7 @@ def _reference(organ, model, data, coupling, geoms=None):
     law freezes it, ``m = -f / |f|``); every other point near the instrument gets ``m`` minus
     the geom's outward normal at its current target, so a contact the plugin missed enters the
     reference's complementarity problem."""
-    from mjbem.coupling import outward_normal
+    from mjbem.plugin.coupling import outward_normal
 
     geoms = _geoms(model, data, coupling) if geoms is None else geoms
     pts = coupling.points
@@ -380,7 +380,7 @@ def strike_cell(dt, E, nu, integrator=DEFAULT_INTEGRATOR):
 def _reference_at(organ, coupling, geoms, force, points, forces):
     """:func:`_reference` for a recorded pose and solution (directions of the active points
     from the recorded forces, the other candidates at their rest normals' instrument side)."""
-    from mjbem.coupling import outward_normal
+    from mjbem.plugin.coupling import outward_normal
 
     directions = {}
     for kind, size, pos, R in geoms:

@@ -105,7 +105,7 @@ def _organ_without_render(organ):
     """The same organ (same compliance, shared) with no render mesh."""
     from types import SimpleNamespace
 
-    from mjbem.organ import Organ
+    from mjbem.organ.organ import Organ
 
     s = organ.surfaces
     surfaces = SimpleNamespace(coarse=s.coarse, particles=s.particles, fine=None)
@@ -116,7 +116,7 @@ def _without_organs(scene):
     """The scene's spec with its organ declarations removed (instruments stay)."""
     import mujoco
 
-    from mjbem.scene import ORGAN_PREFIX
+    from mjbem.plugin.scene import ORGAN_PREFIX
 
     spec = mujoco.MjSpec.from_file(str(scene))
     for text in list(spec.texts):
@@ -133,7 +133,7 @@ def scene_costs(scene=SCENE, steps=1500, coarse_vertices=None, organ=None):
     import mjbem
 
     if organ is None and coarse_vertices is not None:
-        from mjbem.organ import Organ
+        from mjbem.organ.organ import Organ
 
         organ = Organ.from_model("liver", coarse_vertices=coarse_vertices)
     model, data, plugin = mjbem.load_scene(scene, organs=None if organ is None else {"liver": organ})
@@ -210,7 +210,7 @@ def scene_needs(scene=SCENE, steps=600, organ=None):
     import mujoco
 
     import mjbem
-    from mjbem.organ import Organ
+    from mjbem.organ.organ import Organ
 
     organ = organ or Organ.from_model("liver")
     out = {}
@@ -230,7 +230,7 @@ def collision_surfaces(frequency=11, steps=1000):
     """MuJoCo step (us) with an organ-like surface as a flex or as one mocap sphere per vertex."""
     import mujoco
 
-    from mjbem.shapes import organ_like
+    from mjbem.surfaces.shapes import organ_like
 
     v, f = organ_like(frequency)
     vs = " ".join(f"{x:.6f}" for x in v.ravel())
@@ -275,9 +275,9 @@ def explicit_loop_press(dt=0.002, young_modulus=100e3, depth=0.003, seconds=1.5)
     import mujoco
 
     import mjbem
-    from mjbem.organ import Organ
-    from mjbem.material import Material
-    from mjbem.shapes import organ_like
+    from mjbem.organ.organ import Organ
+    from mjbem.organ.material import Material
+    from mjbem.surfaces.shapes import organ_like
     import trimesh
     from types import SimpleNamespace
 

@@ -4,7 +4,7 @@
 one run on this machine, and writes ``report.md`` with PNG plots into ``DIR``:
 
 1. **Speed against error**: the error of the static deformation under the organ benchmark's patch
-   load (:mod:`mjbem.fem_organ`) against the converged fine FEM reference, and the cost of one
+   load (:mod:`mjbem.reference.organ_patch`) against the converged fine FEM reference, and the cost of one
    update step, for the BEM, the dense product over the whole operator, a sparse FEM that re-solves
    with a reused factorization (:func:`mjbem.bench.accuracy.speed_vs_error`) and MuJoCo's own
    flex (:func:`mjbem.bench.flex.flex_rows`): one log-log plot per organ, a panel per Poisson ratio.
@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import median_time
+from mjbem.bench import median_time
 
 DEFAULT_OUT = Path("docs") / "report"
 REPORT_NAME = "report.md"
@@ -402,7 +402,7 @@ def speed_vs_error_rows(quick: bool = False) -> list:
         Keys :data:`SPEED_KEYS`: ``error`` relative (fraction), ``step_s`` and ``precompute_s``
         in s, ``memory_mb`` in MB.
     """
-    from . import accuracy, flex  # lazily: a missing module fails this section only
+    from mjbem.bench import accuracy, flex  # lazily: a missing module fails this section only
 
     rows = list(accuracy.speed_vs_error(quick=quick))
     rows += list(flex.flex_rows(quick=quick, resolutions=None if quick else FLEX_RESOLUTIONS))
@@ -419,7 +419,7 @@ def _speed_section(quick, out):
     rows = speed_vs_error_rows(quick)
     plots = plot_speed_vs_error(rows, out)
     md = [
-        "Error of the static deformation under the patch load (`mjbem.fem_organ.OrganPatchProblem`) "
+        "Error of the static deformation under the patch load (`mjbem.reference.organ_patch.OrganPatchProblem`) "
         "against the converged fine FEM reference (relative, over the free surface), against the "
         "wall time of one update step; one curve per method through its resolutions.",
         "",
@@ -497,7 +497,7 @@ def hard_case_rows(quick: bool = False) -> list:
     :func:`mjbem.bench.flex.flex_hard_cases`, checked for their keys (:data:`HARD_KEYS`);
     the quantities of :data:`HARD_QUANTITIES` a row lacks are NaN, ``nan_count`` 0 and ``note``
     empty."""
-    from . import flex, hardcases
+    from mjbem.bench import flex, hardcases
 
     rows = [dict(r) for r in hardcases.hard_case_matrix(quick=quick)]
     rows += [dict(r) for r in flex.flex_hard_cases(quick=quick)]
@@ -522,7 +522,7 @@ def default_integrator() -> str:
     """The integrator whose stability goal 3 asks for: the hard-case module's default
     (``DEFAULT_INTEGRATOR``) when it names one, else MuJoCo's own default (Euler)."""
     try:
-        from . import hardcases
+        from mjbem.bench import hardcases
 
         name = getattr(hardcases, "DEFAULT_INTEGRATOR", None)
     except ImportError:
@@ -613,9 +613,9 @@ def _patch_load(problem, vertices, faces, fixed):
 def _organ_step_time(model, compliance, repeats) -> float:
     """Median seconds of one dynamics step (as ``python -m mjbem.bench dynamics``): a new
     contact force at a random free particle every step, on the organ built on ``compliance``."""
-    from ..material import Material
-    from ..organ import Organ
-    from .dynamics import random_contact_step
+    from mjbem.organ.material import Material
+    from mjbem.organ.organ import Organ
+    from mjbem.bench.dynamics import random_contact_step
 
     material = Material.porcine_liver().replace(poisson_ratio=compliance.poisson_ratio,
                                                 young_modulus=compliance.young_modulus)
@@ -647,8 +647,9 @@ def operator_rows(sizes, *, organ: str = TABLE_ORGAN, step_sizes=(), repeats: in
         ``compliance`` (the operator of the last size only, for the loaded-vertex sweep; None
         elsewhere, to free memory).
     """
-    from .. import bem, models
-    from ..fem_organ import OrganPatchProblem
+    from mjbem.bem import operator as bem
+    from mjbem.organ import loader as models
+    from mjbem.reference.organ_patch import OrganPatchProblem
 
     problem = OrganPatchProblem(organ)
     nu = float(problem.model.material["poisson_ratio"])
@@ -679,7 +680,8 @@ def operator_rows(sizes, *, organ: str = TABLE_ORGAN, step_sizes=(), repeats: in
 
 def _warm_up(E, nu):
     """Load the compiled kernels and exercise the build once on a small body (not counted)."""
-    from .. import bem, shapes
+    from mjbem.bem import operator as bem
+    from mjbem.surfaces import shapes
 
     v, f = shapes.organ_like(3)
     bem.Compliance.build(v, f, shapes.held_end(v), E, nu, cache=False)
@@ -897,7 +899,7 @@ def flex_stable_timesteps(quick: bool = False, young_modulus: float = 1.0e6) -> 
         ``young_modulus, poisson_ratio, integrator, stable_timestep, bound_2_over_omega_max``
         (s), ``n_vertices``, ``note``.
     """
-    from . import flex
+    from mjbem.bench import flex
 
     return list(flex.stable_timesteps(young_moduli=(young_modulus,), quick=quick))
 

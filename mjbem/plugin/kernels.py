@@ -1,9 +1,9 @@
-"""Compiled kernels of the organ coupling (:mod:`mjbem.coupling`), at module level so that numba's
+"""Compiled kernels of the organ coupling (:mod:`mjbem.plugin.coupling`), at module level so that numba's
 on-disk cache serves them across processes (kernels defined inside a function and calling each
 other are closures, which numba recompiles in every process: ~10 s at the first step).
 
-``mjbem.coupling._compiled_geometry()`` hands them out; the NumPy functions of
-:mod:`mjbem.coupling` (``line_interval``, ``outward_normal``, ``solve_contacts``' fallback) are
+``mjbem.plugin.coupling._compiled_geometry()`` hands them out; the NumPy functions of
+:mod:`mjbem.plugin.coupling` (``line_interval``, ``outward_normal``, ``solve_contacts``' fallback) are
 their reference in the tests.
 """
 

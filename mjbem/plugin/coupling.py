@@ -315,7 +315,7 @@ def _compiled_geometry():
     global _GEOMETRY
     if _GEOMETRY is not None:
         return _GEOMETRY
-    from . import _coupling_kernels as k
+    from mjbem.plugin import kernels as k
 
     _GEOMETRY = SimpleNamespace(interval=k.interval, normal=k.normal, detect=k.detect,
                                 capacitance=k.capacitance, active_set=k.active_set,
@@ -429,15 +429,15 @@ class MaskedCompliance:
     """Small dense blocks of the organ's compliance between contact points.
 
     ``C[p, q]`` (3 x 3, m/N) is the displacement of point ``p`` per unit force applied at point
-    ``q``, exactly as :class:`mjbem.organ.Organ` computes targets: the force is split over the
+    ``q``, exactly as :class:`mjbem.organ.organ.Organ` computes targets: the force is split over the
     point's face corners, the part on held corners goes into the support, the rest is spread by
     the pressure mask and multiplied by the BEM compliance. With the mask folded into the
-    operator (:meth:`mjbem.bem.Compliance.masked`) a block reads only the rows and columns of
+    operator (:meth:`mjbem.bem.operator.Compliance.masked`) a block reads only the rows and columns of
     the touched points' face corners.
 
     Parameters
     ----------
-    response : mjbem.bem.Compliance
+    response : mjbem.bem.operator.Compliance
         The masked compliance (``compliance.masked(mask.matrix)``, or the plain compliance
         when there is no mask).
     points : ContactPoints
@@ -464,7 +464,7 @@ class MaskedCompliance:
 
     @classmethod
     def of_organ(cls, organ, points: ContactPoints) -> "MaskedCompliance":
-        """The operator an :class:`mjbem.organ.Organ` steps with (shared, not copied)."""
+        """The operator an :class:`mjbem.organ.organ.Organ` steps with (shared, not copied)."""
         response = getattr(organ, "response", None)
         if response is None:
             response = organ.compliance
@@ -520,7 +520,7 @@ class MaskedCompliance:
 def _unit_operator(compliance):
     """The compliance's transposed unit operator ``(3 n_free, 3 n_free)`` float32, E = 1 Pa.
 
-    Uses :class:`mjbem.bem.Compliance`'s stored array when present (no copy); otherwise builds
+    Uses :class:`mjbem.bem.operator.Compliance`'s stored array when present (no copy); otherwise builds
     it once from ``compliance.matrix()``.
     """
     unit = getattr(compliance, "unit_operator", None)
@@ -782,7 +782,7 @@ class OrganCoupling:
 
     Parameters
     ----------
-    organ : mjbem.organ.Organ
+    organ : mjbem.organ.organ.Organ
     model : mujoco.MjModel
     instruments : list of Instrument
     pos : (3,) float
@@ -826,7 +826,7 @@ class OrganCoupling:
         n = len(cv)
         rest = np.asarray(organ.rest_positions)
         # Contact points: the coarse vertices, edge midpoints and face centroids when the first
-        # particles are the coarse vertices (mjbem.surfaces' convention), else the particles.
+        # particles are the coarse vertices (mjbem.surfaces.build' convention), else the particles.
         self._refined = len(rest) >= n and np.allclose(rest[:n], cv, rtol=0, atol=1e-12)
         if self._refined:
             self.points = ContactPoints.refined(cv, surfaces.coarse.faces)
@@ -989,7 +989,7 @@ class OrganCoupling:
 
     def step(self, model, data, dt: float) -> None:
         """One coupling step at the current MuJoCo pose (call between ``mj_step1`` and
-        ``mj_step2``, or before ``mj_step`` for RK4 models, see :mod:`mjbem.scene`): contacts, organ load and ``organ.step(dt)``, contact particles on the
+        ``mj_step2``, or before ``mj_step`` for RK4 models, see :mod:`mjbem.plugin.scene`): contacts, organ load and ``organ.step(dt)``, contact particles on the
         instruments, ``data.xfrc_applied`` of instrument bodies with dofs, ``instrument_forces``.
 
         :attr:`timings` holds the seconds each part took (the paper's Table 2 rows):

@@ -1,6 +1,6 @@
 """Mixed displacement-pressure FEM (Taylor-Hood P2-P1): linear elasticity up to nu = 0.5.
 
-Pure-displacement finite elements (:func:`mjbem.fem_reference.solve_elasticity`) are undefined
+Pure-displacement finite elements (:func:`mjbem.reference.fem.solve_elasticity`) are undefined
 at ``nu = 0.5`` (the Lame constant ``lambda = E nu / ((1 + nu)(1 - 2 nu))`` is infinite) and lock
 as ``nu -> 0.5``. The mixed formulation keeps the pressure ``p = -lambda div u`` as a separate
 unknown, so that ``sigma = 2 mu eps(u) - p I`` and
@@ -21,7 +21,7 @@ displacement-only problem.
 
 Solver
     MINRES with the block-diagonal preconditioner ``diag(P_A, S^-1)``: ``P_A`` one symmetric
-    two-level p-multigrid cycle (:class:`mjbem.fem_reference._TwoLevel`, quadratic -> linear
+    two-level p-multigrid cycle (:class:`mjbem.reference.fem._TwoLevel`, quadratic -> linear
     elements, Chebyshev/block-Jacobi smoothing) on ``A`` (whose Lame lambda is 0: well
     conditioned whatever nu), and ``S = (1 / mu + 1 / lambda) diag(M)`` for the pressure
     Schur complement ``B A^-1 B^T + M / lambda`` (spectrally equivalent for a stable pair).
@@ -90,7 +90,7 @@ def solve_elasticity_mixed(mesh, mesh1, young_modulus: float, poisson_ratio: flo
                            intorder: int | None = None):
     """Taylor-Hood P2-P1 linear elasticity with mixed boundary conditions, nu in (-1, 0.5].
 
-    Same conventions as :func:`mjbem.fem_reference.solve_elasticity`.
+    Same conventions as :func:`mjbem.reference.fem.solve_elasticity`.
 
     Parameters
     ----------
@@ -116,11 +116,11 @@ def solve_elasticity_mixed(mesh, mesh1, young_modulus: float, poisson_ratio: flo
 
     Returns
     -------
-    mjbem.fem_reference.FemSolution
+    mjbem.reference.fem.FemSolution
         Surface trace of the displacement; ``meta`` also holds ``pressure_range`` (Pa) and
         ``formulation``.
     """
-    from mjbem import fem_reference as fr
+    from mjbem.reference import fem as fr
 
     _check_material(young_modulus, poisson_ratio)
     if solver not in ("auto", "direct", "minres"):
@@ -188,7 +188,7 @@ def solve_elasticity_mixed(mesh, mesh1, young_modulus: float, poisson_ratio: flo
 
 def _minres(k, rhs, a_ff, m, n_u, basis, mesh1, free, inv_lambda, mu, rtol):
     """Block-diagonally preconditioned MINRES on the saddle-point system."""
-    from mjbem import fem_reference as fr
+    from mjbem.reference import fem as fr
 
     cycle = fr._TwoLevel(a_ff, fr._prolongation(mesh1, basis)[free])
     schur_diag = (1.0 / mu + inv_lambda) * np.asarray(m.diagonal())

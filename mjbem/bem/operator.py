@@ -47,8 +47,10 @@ import scipy.linalg
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from . import integrals, quadrature
-from .kelvin import shear_modulus
+from mjbem.bem import integrals
+
+from mjbem.bem import quadrature
+from mjbem.bem.kelvin import shear_modulus
 
 __all__ = ["solve_mixed", "Compliance", "assemble", "METHOD_VERSION"]
 
@@ -303,7 +305,7 @@ def _rigid_body_diagonal(H):
 
 
 def _validated(vertices, faces, fixed, young_modulus, poisson_ratio):
-    from .meshcheck import check_fixed, check_material, check_surface
+    from mjbem.surfaces.meshcheck import check_fixed, check_material, check_surface
 
     vertices, faces = check_surface(vertices, faces)
     young_modulus, poisson_ratio = check_material(young_modulus, poisson_ratio)
@@ -350,7 +352,7 @@ def solve_mixed(vertices, faces, fixed, u_fixed, t_free, young_modulus, poisson_
     t : (n, 3) float
         Traction (Pa): the reaction (held side) on fixed rows, ``t_free`` on free rows.
     """
-    from .meshcheck import as_points
+    from mjbem.surfaces.meshcheck import as_points
 
     vertices, faces, fixed, E, nu = _validated(vertices, faces, fixed, young_modulus, poisson_ratio)
     n = len(vertices)
@@ -454,7 +456,7 @@ class Compliance:
         poisson_ratio : float
             In (-1, 0.5].
         cache : bool
-            Load from and store to the on-disk cache (:mod:`mjbem.cache`); the key covers the
+            Load from and store to the on-disk cache (:mod:`mjbem.bem.cache`); the key covers the
             mesh, the fixed set, ``nu`` and :data:`METHOD_VERSION`, not ``E``.
 
         Returns
@@ -464,7 +466,7 @@ class Compliance:
         vertices, faces, fixed, E, nu = _validated(vertices, faces, fixed, young_modulus, poisson_ratio)
         key = None
         if cache:
-            from . import cache as disk
+            from mjbem.bem import cache as disk
 
             key = disk.cache_key("compliance", METHOD_VERSION, STORAGE_VERSION, vertices, faces, fixed,
                                  float(nu))
@@ -477,7 +479,7 @@ class Compliance:
 
     def with_young_modulus(self, young_modulus: float) -> "Compliance":
         """The same operator for another Young's modulus (shares memory; no recomputation)."""
-        from .meshcheck import check_material
+        from mjbem.surfaces.meshcheck import check_material
 
         E, _ = check_material(young_modulus, self.poisson_ratio)
         other = Compliance(self.vertices, self.faces, self.fixed, self._unit, E, self.poisson_ratio)
@@ -514,7 +516,7 @@ class Compliance:
             raise ValueError(f"spread must have shape ({n}, {n}); got {S.shape}")
         key = None
         if cache and self.cache_key is not None:
-            from . import cache as disk
+            from mjbem.bem import cache as disk
 
             key = disk.cache_key("masked", self.cache_key, S.indptr, S.indices, S.data)
         unit, _ = _cached(key, lambda: (self._compose(S), None), {"base": self.cache_key})
@@ -621,7 +623,7 @@ def _cached(key, compute, meta):
     """
     if key is None:
         return compute()
-    from . import cache as disk
+    from mjbem.bem import cache as disk
 
     hit = disk.load(key, mmap=True)
     if hit is not None and "unit" in hit[0]:
@@ -647,7 +649,7 @@ def _unit_compliance(vertices, faces, fixed, nu):
         ``assembly_s`` (H and G) and ``solve_s`` (LU factorisation and the solve for the free
         vertices' columns), wall-clock seconds.
     """
-    from .progress import Progress
+    from mjbem.progress import Progress
 
     n = len(vertices)
     corner_node, _ = traction_nodes(faces, fixed)

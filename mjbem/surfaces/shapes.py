@@ -1,7 +1,7 @@
 """Closed test and demo surfaces with good triangles: geodesic spheres and an organ-like body.
 
 These are exact, parameterised shapes used by the tests, the benchmarks and the static demo. Organ
-models reconstructed from segmentation volumes live in :mod:`mjbem.surfaces` and ``models/``.
+models reconstructed from segmentation volumes live in :mod:`mjbem.surfaces.build` and ``models/``.
 """
 
 from __future__ import annotations

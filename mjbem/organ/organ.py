@@ -14,7 +14,7 @@ Targets are recomputed only when the load changed; an organ whose particles have
 unchanged targets (in particular an untouched organ at rest) skips the spring update.
 
 Units: metres, seconds, newtons, kilograms; the material's ``stiffness`` (1/s^2) and
-``damping`` (1/s) are rates per unit particle mass (see :mod:`mjbem.material`).
+``damping`` (1/s) are rates per unit particle mass (see :mod:`mjbem.organ.material`).
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ from types import SimpleNamespace
 import numpy as np
 from scipy import sparse
 
-from .interp import barycentric_map
-from .material import Material
-from .springs import SpringLayer
+from mjbem.surfaces.interp import barycentric_map
+from mjbem.organ.material import Material
+from mjbem.organ.springs import SpringLayer
 
 __all__ = ["Organ", "OrganState", "SETTLE_TOLERANCE", "SETTLE_CHECK_INTERVAL"]
 
@@ -82,7 +82,7 @@ def _surface_arrays(surfaces):
     except AttributeError as exc:
         raise TypeError(
             "surfaces must provide .coarse (.vertices, .faces) and .particles (.positions, .face, "
-            f".barycentric), like mjbem.surfaces.OrganSurfaces; {exc}"
+            f".barycentric), like mjbem.surfaces.build.OrganSurfaces; {exc}"
         ) from None
     n, p = len(vertices), len(positions)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
@@ -141,7 +141,7 @@ class Organ:
     Parameters
     ----------
     surfaces : OrganSurfaces-like
-        The organ's three surfaces (:mod:`mjbem.surfaces`): ``.coarse`` (``trimesh.Trimesh``, m,
+        The organ's three surfaces (:mod:`mjbem.surfaces.build`): ``.coarse`` (``trimesh.Trimesh``, m,
         the BEM mesh, closed and outward), ``.particles`` (``.positions (p, 3)``, ``.face (p,)``
         and ``.barycentric (p, 3)`` on the coarse mesh) and, for :meth:`render_vertices`,
         ``.fine`` (``trimesh.Trimesh``) with a ``(r, p)`` particle -> render map.
@@ -150,7 +150,7 @@ class Organ:
     fixed : (n,) bool, optional
         Held coarse vertices (zero displacement). Default: ``compliance.fixed`` if a compliance
         is given, else ``surfaces.fixed``. An organ must be held somewhere.
-    compliance : mjbem.bem.Compliance-like, optional
+    compliance : mjbem.bem.operator.Compliance-like, optional
         Precomputed operator with ``.displacement(forces, indices=...)`` (and, if present, the
         fast ``.free_displacement(indices, forces)``, ``.young_modulus``, ``.poisson_ratio``,
         ``.fixed``, ``.with_young_modulus(E)``). Default: ``Compliance.build(...)`` on the coarse
@@ -158,7 +158,7 @@ class Organ:
         one built for another Poisson ratio is rejected.
     mask_scale : float or None
         The paper's mask scale (neighbours / coarse vertices, 0.01-0.05) of the default
-        :class:`mjbem.mask.PressureMask`, which leaves the held vertices out. ``None``: no mask
+        :class:`mjbem.bem.mask.PressureMask`, which leaves the held vertices out. ``None``: no mask
         (forces act on the vertices they land on).
     mask : object, optional
         A ready mask with ``.spread(indices, forces) -> (indices, forces)``; overrides
@@ -172,7 +172,7 @@ class Organ:
         Particle displacements -> render-vertex displacements (rows normalized). Default: the
         surfaces' own map (``particles_to_render``, ``render_map`` or ``kernel_map``).
     integrator : {"exact", "rk2"}
-        Spring integrator (:class:`mjbem.springs.SpringLayer`). ``"exact"`` is stable for any
+        Spring integrator (:class:`mjbem.organ.springs.SpringLayer`). ``"exact"`` is stable for any
         step.
     settle_tolerance : float
         Distance (m) under which settled particles are snapped onto unchanged targets and stop
@@ -275,7 +275,7 @@ class Organ:
 
         Parameters
         ----------
-        model : str, path or mjbem.models.OrganModel
+        model : str, path or mjbem.organ.loader.OrganModel
             ``"liver"``, ``"kidney"``, a model folder, or a loaded model.
         material : Material, optional
             Default: the model's preset (``Material.porcine_liver()`` / ``porcine_kidney()``)
@@ -286,7 +286,7 @@ class Organ:
             The other :class:`Organ` arguments (``mask_scale``, ``integrator``, ...).
         """
         if not hasattr(model, "surfaces"):
-            from .models import load
+            from mjbem.organ.loader import load
 
             model = load(model, coarse_vertices=coarse_vertices, particle_density=particle_density)
         if material is None:
@@ -329,7 +329,7 @@ class Organ:
 
     def _compliance(self, compliance, material, cache):
         if compliance is None:
-            from .bem import Compliance
+            from mjbem.bem.operator import Compliance
 
             return Compliance.build(self._coarse_vertices, self._coarse_faces, self.fixed,
                                     material.young_modulus, material.poisson_ratio, cache=cache)
@@ -344,14 +344,14 @@ class Organ:
 
     def _masked_compliance(self):
         """The operator a step applies: the compliance with the mask folded in when both allow
-        it (:meth:`mjbem.bem.Compliance.masked`), else None (spread, then multiply)."""
+        it (:meth:`mjbem.bem.operator.Compliance.masked`), else None (spread, then multiply)."""
         if self.mask is None or not hasattr(self.mask, "matrix") or not hasattr(self.compliance, "masked"):
             return None
         return self.compliance.masked(self.mask.matrix)
 
     def _compiled_product(self):
         """``(unit, position, 1/E)`` for the compiled target update when the operator a step
-        applies is a :class:`mjbem.bem.Compliance` (its float32 ``unit_operator`` over the free
+        applies is a :class:`mjbem.bem.operator.Compliance` (its float32 ``unit_operator`` over the free
         vertices, this organ's free vertices), else None (the operator's own product)."""
         op = self._response if self._response is not None else (
             self.compliance if self.mask is None else None)
@@ -369,7 +369,7 @@ class Organ:
     def _default_mask(self, mask_scale):
         if mask_scale is None:
             return None
-        from .mask import PressureMask
+        from mjbem.bem.mask import PressureMask
 
         return PressureMask(self._coarse_vertices, self._coarse_faces, scale=mask_scale,
                             exclude=self.fixed)
@@ -496,9 +496,11 @@ class Organ:
             raise ValueError(f"points must be finite; point {i} is {pts[i].tolist()}")
         import trimesh
 
-        mesh = trimesh.Trimesh(self._coarse_vertices, self._coarse_faces, process=False)
-        closest, _, tri = trimesh.proximity.closest_point(mesh, pts)
-        w = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], closest)
+        from mjbem.surfaces.build import _Projector
+
+        projector = _Projector(self._coarse_vertices, self._coarse_faces)
+        closest, tri = projector.closest_exact(pts)
+        w = trimesh.triangles.points_to_barycentric(projector.triangles[tri], closest)
         w = np.clip(w, 0.0, None)
         return tri.astype(np.int64), w / w.sum(axis=1, keepdims=True)
 
@@ -750,7 +752,7 @@ class Organ:
         ----------
         free_displacements : (n_free, 3) or (3 n_free,) float
             Displacements of the free coarse vertices (m), in the order of ``~fixed``, as
-            :meth:`mjbem.bem.Compliance.free_displacement` returns them.
+            :meth:`mjbem.bem.operator.Compliance.free_displacement` returns them.
         out : (p, 3) float64 array, optional
             Where to write the result (a new array by default; never the organ's own state).
 
@@ -948,7 +950,7 @@ class Organ:
     @property
     def response(self):
         """The operator a step multiplies the load by: the compliance with the pressure mask
-        folded in (:meth:`mjbem.bem.Compliance.masked`; forces on held vertices go into the
+        folded in (:meth:`mjbem.bem.operator.Compliance.masked`; forces on held vertices go into the
         support), the plain compliance when the organ has no mask, or None when a custom mask
         cannot be folded in (no ``.matrix``). Shared, not copied; read it, do not modify it."""
         if self._response is not None:
@@ -957,7 +959,7 @@ class Organ:
 
     @property
     def springs(self) -> SpringLayer:
-        """The particles' spring-damper layer (:class:`mjbem.springs.SpringLayer`)."""
+        """The particles' spring-damper layer (:class:`mjbem.organ.springs.SpringLayer`)."""
         return self._springs
 
     def place_particles(self, particles, positions) -> None:
@@ -1063,7 +1065,7 @@ _TARGETS_KERNEL = None
 
 def _targets_kernel():
     """Compiled load -> particle targets: ``u = sum_r f_r / E * unit[3 position(v_r) + a]`` in
-    float32 (as :meth:`mjbem.bem.Compliance.free_displacement`, row by row, in the same order),
+    float32 (as :meth:`mjbem.bem.operator.Compliance.free_displacement`, row by row, in the same order),
     then ``targets = rest + B_free u`` (as ``Organ.targets_for``, in the same order)."""
     global _TARGETS_KERNEL
     if _TARGETS_KERNEL is None:

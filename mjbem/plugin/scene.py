@@ -14,7 +14,7 @@ its ``data`` holds ``key=value`` pairs separated by ``;``::
 
 Plain MuJoCo loads such a file unchanged (``<custom>`` text is inert); :func:`load_scene` reads
 the entries and adds each organ to the model with :class:`mujoco.MjSpec` before compiling:
-its collision surface (a flex, :mod:`mjbem.collision`), its render mesh (a mesh geom on a
+its collision surface (a flex, :mod:`mjbem.plugin.collision`), its render mesh (a mesh geom on a
 static body ``mjbem_NAME``), and 3-D user sensors ``NAME_force`` (force the organ exerts on all
 its instruments) and ``NAME_INSTRUMENT_force`` (on each), in newtons, world frame.
 
@@ -29,7 +29,7 @@ Organ keys (all but ``model`` optional):
 ``instruments``
     Names of ``mjbem:instrument:`` entries that touch this organ (default: all of them).
 ``young_modulus``, ``poisson_ratio``, ``density``, ``stiffness``, ``damping``
-    Material overrides (SI; see :class:`mjbem.material.Material`); default: the model's preset.
+    Material overrides (SI; see :class:`mjbem.organ.material.Material`); default: the model's preset.
 ``mask_scale``
     The pressure mask's scale (default 0.02).
 ``coarse_vertices``, ``particle_density``
@@ -66,8 +66,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .collision import INSTRUMENT_BIT, ORGAN_BIT, FlexSurface
-from .coupling import SUPPORTED_GEOMS, Instrument, OrganCoupling
+from mjbem.plugin.collision import INSTRUMENT_BIT, ORGAN_BIT, FlexSurface
+from mjbem.plugin.coupling import SUPPORTED_GEOMS, Instrument, OrganCoupling
 
 __all__ = ["load_scene", "ScenePlugin", "OrganEntry", "InstrumentEntry", "parse_scene",
            "ORGAN_PREFIX", "INSTRUMENT_PREFIX"]
@@ -199,7 +199,7 @@ def parse_scene(spec):
 
 
 def _material(entry: OrganEntry, model_material: dict | None):
-    from .material import Material
+    from mjbem.organ.material import Material
 
     preset = (model_material or {}).get("preset", "porcine_liver")
     base = getattr(Material, preset, Material.porcine_liver)()
@@ -210,9 +210,9 @@ def _material(entry: OrganEntry, model_material: dict | None):
 
 
 def _build_organ(entry: OrganEntry, base_dir: Path):
-    """An :class:`mjbem.organ.Organ` for a declaration (model folder -> surfaces, compliance)."""
-    from . import models
-    from .organ import Organ
+    """An :class:`mjbem.organ.organ.Organ` for a declaration (model folder -> surfaces, compliance)."""
+    from mjbem.organ import loader as models
+    from mjbem.organ.organ import Organ
 
     if entry.model is None:
         raise ValueError(f"organ {entry.name!r} names no model (model=...) and none was given "
@@ -277,8 +277,8 @@ class ScenePlugin:
     model : mujoco.MjModel
     data : mujoco.MjData
     organs : dict of str -> _OrganHandle
-        Per organ: ``.organ`` (:class:`mjbem.organ.Organ`), ``.coupling``
-        (:class:`mjbem.coupling.OrganCoupling`), ``.flex`` (:class:`mjbem.collision.FlexSurface`).
+        Per organ: ``.organ`` (:class:`mjbem.organ.organ.Organ`), ``.coupling``
+        (:class:`mjbem.plugin.coupling.OrganCoupling`), ``.flex`` (:class:`mjbem.plugin.collision.FlexSurface`).
     timings : dict
         Seconds spent in the last :meth:`step`: ``mujoco`` (mj_step1 + mj_step2; for RK4 models
         mj_step1 + mj_step), ``organs``
@@ -493,7 +493,7 @@ def load_scene(path, *, organs: dict | None = None):
     path : str or path or mujoco.MjSpec
         The scene file (or a spec already loaded).
     organs : dict of str -> Organ, optional
-        Ready :class:`mjbem.organ.Organ` objects for declared organs (by name), in the organ's
+        Ready :class:`mjbem.organ.organ.Organ` objects for declared organs (by name), in the organ's
         own frame; they replace the declaration's ``model`` (material keys are then ignored).
 
     Returns

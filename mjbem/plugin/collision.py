@@ -17,7 +17,7 @@ non-colliding mesh geom). A thousand mocap spheres are 15x slower (broadphase ov
 bodies) and leave gaps between spheres. A mesh geom would collide as its convex hull.
 
 Instruments declared to the organ do not collide with this surface (their contacts are solved
-exactly by :mod:`mjbem.coupling`); every other body does, and its MuJoCo contact forces load the
+exactly by :mod:`mjbem.plugin.coupling`); every other body does, and its MuJoCo contact forces load the
 organ through :meth:`FlexSurface.contact_loads` (the paper's explicit loop: fine for light
 objects resting on the organ, see the coupling module for why instruments are not done so).
 

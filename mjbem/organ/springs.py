@@ -199,7 +199,7 @@ class SpringLayer:
     Notes
     -----
     Only the rates ``k / m`` and ``d / m`` enter the motion; :meth:`from_rates` builds a layer
-    from them directly (as :class:`mjbem.organ.Organ` does with a :class:`mjbem.Material`).
+    from them directly (as :class:`mjbem.organ.organ.Organ` does with a :class:`mjbem.Material`).
     The layer holds no particle state: :meth:`step` maps a state to the next one.
     """
 

@@ -17,8 +17,8 @@ as the particle surface is refined. A stiffness in N/m per particle would make t
 faster every time the particle density is raised; a rate per unit mass makes the temporal
 response a property of the material only, the same for every mesh. It also makes every particle of
 an organ follow the *same* linear filter of its target, which is what lets
-:class:`mjbem.organ.Organ` report the organ's elastic reaction force exactly without inverting the
-compliance (see :attr:`mjbem.organ.Organ.reaction_force`).
+:class:`mjbem.organ.organ.Organ` report the organ's elastic reaction force exactly without inverting the
+compliance (see :attr:`mjbem.organ.organ.Organ.reaction_force`).
 
 Mapping from the paper's numbers
     The paper's damping ratios ``zeta = d / (2 sqrt(k))`` over its ranges are 0.19-0.89: lightly to

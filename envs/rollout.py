@@ -1,9 +1,9 @@
-"""The main job: one environment episode with a scripted policy, its video, and what happened.
+"""One environment episode with a scripted policy, its video, and what happened.
 
 ``run_episode()`` makes a registered environment, runs its scripted policy
 (:mod:`mjbem.envs.policies`) for one episode, writes the rendered episode (``out/episode.mp4``,
 the force trace beside the video) where a GL backend exists, and prints the force trace summary
-and the per-step timings. ``python -m mjbem.envs.episode`` runs it from the command line.
+and the per-step timings. ``python -m mjbem.envs.rollout`` (or ``python -m mjbem --env ID``) runs it from the command line.
 """
 
 from __future__ import annotations
@@ -151,7 +151,7 @@ def run_episode(env_id: str = "mjbem/Palpation-v0", *, seed: int = 0, steps: int
 def main(argv=None) -> int:
     from . import ENVIRONMENTS
 
-    parser = argparse.ArgumentParser(prog="python -m mjbem.envs.episode", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m mjbem.envs.rollout", description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="mjbem/Palpation-v0", choices=sorted(ENVIRONMENTS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=None, help="stop after N steps")

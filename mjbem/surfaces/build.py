@@ -43,9 +43,9 @@ from scipy import ndimage
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 from scipy.spatial import cKDTree
 
-from ._optional import require
-from .interp import DEFAULT_NEIGHBOURS, DEFAULT_SUPPORT, barycentric_map, kernel_map
-from .meshcheck import check_surface, signed_volume
+from mjbem._optional import require
+from mjbem.surfaces.interp import DEFAULT_NEIGHBOURS, DEFAULT_SUPPORT, barycentric_map, kernel_map
+from mjbem.surfaces.meshcheck import check_surface, signed_volume
 
 __all__ = [
     "OrganSurfaces",
@@ -202,10 +202,10 @@ class OrganSurfaces:
         Particles on the coarse mesh.
     particle_map : (p, n_coarse) scipy.sparse.csr_matrix
         Coarse vertex displacements -> particle displacements (barycentric,
-        :func:`mjbem.interp.barycentric_map`).
+        :func:`mjbem.surfaces.interp.barycentric_map`).
     render_map : (r, p) scipy.sparse.csr_matrix
         Particle displacements -> render vertex displacements (spiky kernel with first-order
-        correction, :func:`mjbem.interp.kernel_map`; rows sum to 1, rigid motions exact).
+        correction, :func:`mjbem.surfaces.interp.kernel_map`; rows sum to 1, rigid motions exact).
     fine_quality, coarse_quality : MeshQuality
     max_deviation : float
         Largest distance (m) from the coarse mesh (vertices and face centroids) to the fine mesh.
@@ -213,7 +213,7 @@ class OrganSurfaces:
         ``count * voxel volume`` (m^3) of the segmentation after component selection and
         filling (:func:`from_volume` only).
     fixed : (n_coarse,) bool or None
-        Held coarse vertices, when the surfaces come from an organ model (``mjbem.models``).
+        Held coarse vertices, when the surfaces come from an organ model (``mjbem.organ.loader``).
     timings : dict
         Seconds spent per stage (not part of the result's identity).
     """
@@ -261,7 +261,7 @@ class OrganSurfaces:
         seed : int
             Seed of the particle sampling.
         **kernel
-            ``neighbours``, ``support``, ``order`` of :func:`mjbem.interp.kernel_map`.
+            ``neighbours``, ``support``, ``order`` of :func:`mjbem.surfaces.interp.kernel_map`.
         """
         particles, pmap, rmap = _particles_and_maps(self.coarse, self.fine, particle_density, seed, kernel)
         return dataclasses.replace(self, particles=particles, particle_map=pmap, render_map=rmap)
@@ -351,7 +351,7 @@ def from_volume(
     seed : int
         Seed of the particle sampling (``particle_density > 1``).
     neighbours, support : int, float
-        Kernel-map neighbourhood (:func:`mjbem.interp.kernel_map`).
+        Kernel-map neighbourhood (:func:`mjbem.surfaces.interp.kernel_map`).
 
     Returns
     -------
@@ -1139,6 +1139,25 @@ class _Projector:
         best = np.argmin(((cand - points[:, None, :]) ** 2).sum(axis=2), axis=1)
         rows = np.arange(points.shape[0])
         return cand[rows, best], idx[rows, best]
+
+    def closest_exact(self, points):
+        """:meth:`closest`, exact: every triangle whose centroid lies within the candidates'
+        distance plus the largest centroid-to-corner radius is checked (scipy's k-d tree; no
+        spatial index from trimesh, which would need rtree)."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        best, tri = self.closest(points)
+        dist = np.linalg.norm(best - points, axis=1)
+        centroids = self.triangles.mean(axis=1)
+        reach = float(np.max(np.linalg.norm(self.triangles - centroids[:, None], axis=2)))
+        for i, near in enumerate(self.tree.query_ball_point(points, dist + reach + 1e-12)):
+            if len(near) <= self.k:
+                continue
+            near = np.asarray(near)
+            cand = trimesh.triangles.closest_point(self.triangles[near],
+                                                   np.repeat(points[i:i + 1], len(near), axis=0))
+            j = int(np.argmin(((cand - points[i]) ** 2).sum(axis=1)))
+            best[i], tri[i] = cand[j], near[j]
+        return best, tri
 
     def project(self, points):
         """Closest points (p, 3) and the surface's unit normals there (p, 3)."""

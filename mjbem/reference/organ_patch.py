@@ -7,9 +7,9 @@ problem, defined here and nowhere else:
 * the body: the organ's fine surface (``models/<organ>``), in the organ frame (m);
 * held (``u = 0``): every surface point that the model's geometric fixed-region rule selects
   (``organ.json``'s ``fixed.rule``, evaluated with the point's outward normal, see
-  :func:`mjbem.models.held_points`); a method that holds vertices holds those of its own mesh
+  :func:`mjbem.surfaces.held.held_points`); a method that holds vertices holds those of its own mesh
   that the rule selects. The coarse BEM meshes (:meth:`OrganPatchProblem.coarse_surface`) are by
-  default *conforming* (:mod:`mjbem.conform`): their edges follow the region's boundary on the
+  default *conforming* (:mod:`mjbem.surfaces.conform`): their edges follow the region's boundary on the
   fine surface, and the vertices on it or inside (by the fine surface's normals, as the FEM
   decides its held nodes) are held; ``conforming=False`` gives the model's plain mesh, held
   where the rule selects its vertices with the mesh's own normals;
@@ -22,22 +22,22 @@ A method with linear triangles turns the traction into nodal forces with
 :meth:`OrganPatchProblem.nodal_forces` (consistent load, ``f_i = int t phi_i dA``).
 
 The FEM reference (:func:`reference_displacement`)
-    * Surface: the fine model surface remeshed isotropically (:func:`mjbem.surfaces.remesh`,
+    * Surface: the fine model surface remeshed isotropically (:func:`mjbem.surfaces.build.remesh`,
       1000 vertices at the default level), then graded towards the held-region boundary (the
       rule's boundary on the fine surface): triangles are bisected (longest edge, conforming)
       down to ``h0 / 2**depth`` there, growing by 0.5 per unit distance; new vertices are
       projected onto the fine surface (:data:`LEVELS`).
     * Volume: TetGen quality mesh keeping that surface; quadratic tetrahedra made
       isoparametric (mid-edge nodes of boundary edges projected onto the fine surface; elements
-      this would fold keep straight edges, :func:`mjbem.fem_reference._untangle`).
+      this would fold keep straight edges, :func:`mjbem.reference.fem._untangle`).
     * Held: every boundary node (vertex or mid-edge node) that the rule selects, with the
       fine surface's interpolated vertex normal at the node; the traction is integrated over the
-      curved facets (:func:`mjbem.fem_reference.solve_elasticity`).
+      curved facets (:func:`mjbem.reference.fem.solve_elasticity`).
     * ``nu < 0.49``: displacement-only P2 with p-multigrid PCG; ``nu >= 0.49``: Taylor-Hood
-      P2-P1 (:mod:`mjbem.fem_mixed`), valid up to and including 0.5.
+      P2-P1 (:mod:`mjbem.reference.taylor_hood`), valid up to and including 0.5.
     * Output: the quadratic surface trace, read at the closest point of each query point (coarse
       BEM vertices lie within ~0.6 mm of it); solved for ``E = 1``, cached with
-      :mod:`mjbem.cache`, divided by ``E``.
+      :mod:`mjbem.bem.cache`, divided by ``E``.
 
     The held-region boundary is a stress singularity and dominates the FEM's error, so grading
     pays far more than uniform refinement (liver, nu = 0.3, change of the displacement at the
@@ -123,8 +123,8 @@ class OrganPatchProblem:
 
     @cached_property
     def model(self):
-        """The stored organ model (:class:`mjbem.models.OrganModel`)."""
-        from mjbem import models
+        """The stored organ model (:class:`mjbem.organ.loader.OrganModel`)."""
+        from mjbem.organ import loader as models
 
         return models.load(self.organ)
 
@@ -148,7 +148,7 @@ class OrganPatchProblem:
             Wanted vertex count; default the stored coarse mesh's.
         conforming : bool
             True (default): a mesh whose edges follow the held region's boundary and which is
-            graded towards it (:func:`mjbem.conform.conforming_mesh`, within ~10 % of
+            graded towards it (:func:`mjbem.surfaces.conform.conforming_mesh`, within ~10 % of
             ``n_vertices``; cached in memory per count), held = on the boundary or inside by
             the fine surface's normals, as the FEM reference decides. False: the model's plain
             mesh (the stored one, or rebuilt from the volume at ``n_vertices``), held by the
@@ -158,7 +158,7 @@ class OrganPatchProblem:
             key = None if n_vertices is None else int(n_vertices)
             cache = self.__dict__.setdefault("_conforming_meshes", {})
             if key not in cache:
-                from mjbem.conform import conforming_mesh
+                from mjbem.surfaces.conform import conforming_mesh
 
                 cv, cf, _ = self.coarse_surface(None, conforming=False)
                 fv, ff = self.fine_surface()
@@ -166,7 +166,7 @@ class OrganPatchProblem:
                                              n_target=len(cv) if key is None else key)
             v, f, fixed = cache[key]
             return v.copy(), f.copy(), fixed.copy()
-        from mjbem import models
+        from mjbem.organ import loader as models
 
         m = self.model if n_vertices is None else models.load(self.organ, coarse_vertices=int(n_vertices))
         c = m.surfaces.coarse
@@ -178,19 +178,19 @@ class OrganPatchProblem:
     def held(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
         """Which surface points are held: ``(m,)`` bool, for points ``(m, 3)`` (m) with their
         outward unit normals ``(m, 3)``."""
-        from mjbem.models import held_points
+        from mjbem.surfaces.held import held_points
 
         return held_points(points, normals, self.rule)
 
     def held_vertices(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         """The rule on a triangle mesh's vertices (area-weighted vertex normals): ``(n,)`` bool."""
-        from mjbem.models import fixed_vertices
+        from mjbem.surfaces.held import fixed_vertices
 
         return fixed_vertices(vertices, faces, self.rule)
 
     @cached_property
     def _frame(self) -> tuple[np.ndarray, np.ndarray]:
-        from mjbem.surfaces import _vertex_normals
+        from mjbem.surfaces.build import _vertex_normals
 
         v, f = self.fine_surface()
         k = int(np.argmin(np.linalg.norm(v - np.asarray(LOAD_TARGETS[self.organ]), axis=1)))
@@ -268,7 +268,7 @@ DEFAULT_LEVEL = 2
 QUICK_LEVEL = 0
 
 #: FEM surface of each level: ``(uniform vertex count, grading depth)``. The fine model surface is
-#: remeshed isotropically (:func:`mjbem.surfaces.remesh`) to the vertex count, then its triangles
+#: remeshed isotropically (:func:`mjbem.surfaces.build.remesh`) to the vertex count, then its triangles
 #: within reach of the held-region boundary are bisected ``depth`` times (edges down to
 #: ``h0 / 2**depth`` there, growing by :data:`_GRADING` per unit distance from it).
 LEVELS = {0: (600, 0), 1: (1000, 0), 2: (1000, 1), 3: (1000, 2), 4: (1500, 3)}
@@ -296,7 +296,7 @@ def _mean_edge(vertices, faces) -> float:
 def _held_boundary_points(problem: OrganPatchProblem) -> np.ndarray:
     """Points on the held-region boundary of the fine surface, ``(k, 3)`` (m): midpoints of
     fine edges whose two vertices the rule classifies differently."""
-    from mjbem.surfaces import _vertex_normals
+    from mjbem.surfaces.build import _vertex_normals
 
     v, f = problem.fine_surface()
     n = _vertex_normals(v, f)
@@ -322,8 +322,8 @@ def fem_surface(problem: OrganPatchProblem, level: int):
     """
     from scipy.spatial import cKDTree
 
-    from mjbem.conform import bisect_toward
-    from mjbem.surfaces import _Projector, remesh
+    from mjbem.surfaces.conform import bisect_toward
+    from mjbem.surfaces.build import _Projector, remesh
 
     n_uniform, depth = LEVELS[int(level)]
     fine_v, fine_f = problem.fine_surface()
@@ -345,9 +345,9 @@ def fem_surface(problem: OrganPatchProblem, level: int):
 def _fem_mesh(problem: OrganPatchProblem, level: int):
     """Isoparametric P2 tetrahedral mesh of the organ: ``(MeshTet2, MeshTet1, info)``; the
     mid-edge nodes of boundary edges are projected onto the fine surface."""
-    from mjbem import fem_reference as fr
+    from mjbem.reference import fem as fr
     from mjbem._optional import require
-    from mjbem.surfaces import _Projector
+    from mjbem.surfaces.build import _Projector
 
     tetgen = require("tetgen", "fem")
     skfem = require("skfem", "fem")
@@ -380,11 +380,11 @@ def _fem_mesh(problem: OrganPatchProblem, level: int):
 
 
 def _held_rule_on_nodes(problem: OrganPatchProblem, mesh, mesh1):
-    """``held(x)`` for :func:`mjbem.fem_reference.solve_elasticity`: the rule evaluated at the
+    """``held(x)`` for :func:`mjbem.reference.fem.solve_elasticity`: the rule evaluated at the
     boundary nodes of ``mesh`` with the fine surface's (interpolated vertex) normals there."""
     from scipy.spatial import cKDTree
 
-    from mjbem.surfaces import _Projector
+    from mjbem.surfaces.build import _Projector
 
     boundary = mesh1.boundary_facets()
     nodes = np.unique(mesh.dofs.get_facet_dofs(boundary).flatten())
@@ -407,17 +407,17 @@ def _held_rule_on_nodes(problem: OrganPatchProblem, mesh, mesh1):
 def solve_organ_fem(problem: OrganPatchProblem, poisson_ratio: float, level: int = DEFAULT_LEVEL,
                     *, verbose: bool = False):
     """Solve the organ problem by FEM for ``E = 1`` (no cache; see :func:`fem_solution`):
-    displacement-only P2 (:func:`mjbem.fem_reference.solve_elasticity`) for
-    ``nu < MIXED_FROM_NU``, Taylor-Hood P2-P1 (:func:`mjbem.fem_mixed.solve_elasticity_mixed`)
+    displacement-only P2 (:func:`mjbem.reference.fem.solve_elasticity`) for
+    ``nu < MIXED_FROM_NU``, Taylor-Hood P2-P1 (:func:`mjbem.reference.taylor_hood.solve_elasticity_mixed`)
     from there to 0.5.
 
     Returns
     -------
-    mjbem.fem_reference.FemSolution
+    mjbem.reference.fem.FemSolution
     """
     import time
 
-    from mjbem import fem_reference as fr
+    from mjbem.reference import fem as fr
 
     nu = _checked_nu(poisson_ratio)
     level = _checked_level(level)
@@ -430,7 +430,7 @@ def solve_organ_fem(problem: OrganPatchProblem, poisson_ratio: float, level: int
         return problem.traction(x)
 
     if nu >= MIXED_FROM_NU:
-        from mjbem.fem_mixed import solve_elasticity_mixed
+        from mjbem.reference.taylor_hood import solve_elasticity_mixed
 
         sol = solve_elasticity_mixed(mesh, mesh1, 1.0, nu, held=held, traction=traction)
     else:
@@ -461,9 +461,9 @@ def _checked_level(level) -> int:
 
 
 def _cache_key(problem: OrganPatchProblem, nu: float, level: int) -> str:
-    from mjbem import cache
+    from mjbem.bem import cache
 
-    from mjbem.fem_reference import _BISECT_SLACK   # the graded bisection's (bisect_toward)
+    from mjbem.reference.fem import _BISECT_SLACK   # the graded bisection's (bisect_toward)
 
     vertices, faces = problem.fine_surface()
     digest = cache.cache_key(
@@ -478,9 +478,9 @@ def _cache_key(problem: OrganPatchProblem, nu: float, level: int) -> str:
 def fem_solution(problem: OrganPatchProblem, poisson_ratio: float, level: int | None = None, *,
                  use_cache: bool = True, verbose: bool = False):
     """The organ FEM solution for ``E = 1`` (:func:`solve_organ_fem`), cached on disk with
-    :mod:`mjbem.cache` (``$MJBEM_CACHE_DIR`` or ``~/.cache/mjbem``)."""
-    from mjbem import cache
-    from mjbem.fem_reference import FemSolution
+    :mod:`mjbem.bem.cache` (``$MJBEM_CACHE_DIR`` or ``~/.cache/mjbem``)."""
+    from mjbem.bem import cache
+    from mjbem.reference.fem import FemSolution
 
     nu = _checked_nu(poisson_ratio)
     level = _checked_level(level)

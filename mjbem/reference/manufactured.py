@@ -2,7 +2,7 @@
 
 The displacement field of a point force placed outside a body is an exact elastostatic solution
 in that body. On a polyhedral surface its traction is ``sigma . n_f`` with each face's own normal,
-discontinuous from face to face; the nodal tractions that :func:`mjbem.bem.solve_mixed` takes
+discontinuous from face to face; the nodal tractions that :func:`mjbem.bem.operator.solve_mixed` takes
 are its L2 projection onto linear elements (:func:`consistent_traction`). The projection keeps
 the resultant force and moment of the load exactly; sampling ``sigma . n`` at the vertices does
 not, and a held body answers a moment imbalance of 1e-4 with a rigid rotation of its free end
@@ -15,8 +15,8 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import spsolve
 
-from . import quadrature
-from .kelvin import point_force_field
+from mjbem.bem import quadrature
+from mjbem.bem.kelvin import point_force_field
 
 __all__ = ["consistent_traction", "kelvin_problem"]
 
@@ -62,7 +62,7 @@ def consistent_traction(vertices, faces, loaded_faces, traction) -> np.ndarray:
 
 
 def kelvin_problem(vertices, faces, fixed, source, force, young_modulus, poisson_ratio):
-    """Boundary data of Kelvin's field for :func:`mjbem.bem.solve_mixed`.
+    """Boundary data of Kelvin's field for :func:`mjbem.bem.operator.solve_mixed`.
 
     Parameters
     ----------

@@ -1,12 +1,12 @@
 """Coarse BEM meshes whose edges follow a held region's boundary, graded towards it.
 
-A BEM that holds the vertices a geometric rule selects (:func:`mjbem.models.held_points`) puts
+A BEM that holds the vertices a geometric rule selects (:func:`mjbem.surfaces.held.held_points`) puts
 the held region's edge up to half an edge length away from the true boundary, differently at
 every resolution; the boundary is a stress singularity (traction ~ r^(-1/2)), so that error
 dominates at ~1000 vertices and does not fall steadily with n. This module makes the mesh
 *conform* to the boundary (every edge lies on one side of it or on it, so the held region is a
 union of triangles) and *grades* it towards the boundary, as the FEM reference's surface is
-(:mod:`mjbem.fem_organ`) and as :func:`mjbem.fem_reference._graded_mesh` does for the clamped
+(:mod:`mjbem.reference.organ_patch`) and as :func:`mjbem.reference.fem._graded_mesh` does for the clamped
 benchmark.
 
 The held region's level set
@@ -14,10 +14,10 @@ The held region's level set
     ``g`` the region's signed geometric distance (ball ``|x - c| - r``; slab ``|s| - w``;
     halfspace ``-s``; ``all``: ``-inf``) and the normal condition (if any) scaled by a length
     ``c`` (only its sign matters for the boundary). ``phi < 0`` exactly where
-    :func:`mjbem.models.held_points` holds the point. The normal ``n`` of a point is that of the
-    fine surface at its closest point (interpolated vertex normals, :class:`mjbem.surfaces._Projector`),
+    :func:`mjbem.surfaces.held.held_points` holds the point. The normal ``n`` of a point is that of the
+    fine surface at its closest point (interpolated vertex normals, :class:`mjbem.surfaces.build._Projector`),
     which is how the FEM reference decides its held nodes
-    (:func:`mjbem.fem_organ._held_rule_on_nodes`).
+    (:func:`mjbem.reference.organ_patch._held_rule_on_nodes`).
 
 The mesh (:func:`conforming_mesh`)
     1. Conform (:func:`_conform`): for each edge whose endpoints lie strictly on opposite sides,
@@ -25,10 +25,10 @@ The mesh (:func:`conforming_mesh`)
        sign of ``phi`` with the fine normals). An endpoint within a quarter of the edge of the
        crossing is moved onto it (the nearer one; never all three corners of a triangle onto the
        curve); the edges that still cross are split at the crossing (their triangles into two or
-       three, :func:`mjbem.fem_reference._split_faces`). Vertices so placed are *on the curve*.
+       three, :func:`mjbem.reference.fem._split_faces`). Vertices so placed are *on the curve*.
     2. Grade (only with ``edge_ratio < 1 / 1.4``; the default :data:`EDGE_RATIO` = 1 does not,
        see there why): triangles whose longest edge exceeds ``slack * min(h0, h_c + grading d)`` are
-       bisected (conforming longest-edge bisection, :func:`mjbem.fem_reference._bisect`), ``d``
+       bisected (conforming longest-edge bisection, :func:`mjbem.reference.fem._bisect`), ``d``
        the distance of the triangle from the boundary, ``h_c = edge_ratio h0`` and ``h0`` the
        base mesh's mean edge; new vertices are edge midpoints projected onto the fine surface,
        and each round is followed by step 1 (which puts the midpoints of curve edges back on the
@@ -39,7 +39,7 @@ The mesh (:func:`conforming_mesh`)
        improves them, the two triangles are nearly coplanar and conformity is kept.
     3. Held: the vertices on the curve and those with ``phi < 0``.
 
-The base mesh is the fine surface remeshed isotropically (:func:`mjbem.surfaces.remesh`) with
+The base mesh is the fine surface remeshed isotropically (:func:`mjbem.surfaces.build.remesh`) with
 fewer vertices; with ``n_target`` its count is chosen (a few secant steps) so that the result has
 about ``n_target`` vertices.
 """
@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mjbem.fem_reference import _BISECT_SLACK  # the bisection rule shared with _bisect's users
+from mjbem.reference.fem import _BISECT_SLACK  # the bisection rule shared with _bisect's users
 
 __all__ = ["level_set", "conforming_mesh", "EDGE_RATIO", "GRADING", "MIN_ANGLE_DEG"]
 
@@ -57,7 +57,7 @@ __all__ = ["level_set", "conforming_mesh", "EDGE_RATIO", "GRADING", "MIN_ANGLE_D
 #: vertices (BEM error against the FEM reference, nu = 0.3 / 0.5; liver, kidney): 1.0 (conforming
 #: only) 2.9 / 4.2 %, 3.6 / 4.0 %; 0.7 with grading 0.5: 3.1 / 4.4 %, 3.7 / 4.2 %; 0.5 with
 #: grading 0.5: 7.1 / 8.2 %, 5.8 / 6.1 %; 0.3 with grading 1.0: 4.7 / 5.4 %, 6.0 / 6.2 %.
-#: Unlike the clamped benchmark (:data:`mjbem.fem_reference.BEM_CLAMP_EDGE_RATIO`), grading
+#: Unlike the clamped benchmark (:data:`mjbem.reference.fem.BEM_CLAMP_EDGE_RATIO`), grading
 #: does not pay on the organs: their rule's boundary is ragged at the fine surface's scale
 #: (normal conditions on noisy normals), and the finer the mesh follows it the more vertices it
 #: spends on the noise and takes from the free surface.
@@ -101,7 +101,7 @@ def level_set(points, normals, rule, normal_scale: float = 1.0) -> np.ndarray:
     normals : (m, 3) float
         Their outward unit normals.
     rule : list of dict
-        As :func:`mjbem.models.held_points` (union of regions, each optionally with a ``normal``
+        As :func:`mjbem.surfaces.held.held_points` (union of regions, each optionally with a ``normal``
         and ``min_cos``).
     normal_scale : float
         Length (m) that multiplies a normal condition's ``min_cos - n . N`` (only the sign, and
@@ -110,7 +110,7 @@ def level_set(points, normals, rule, normal_scale: float = 1.0) -> np.ndarray:
     Returns
     -------
     (m,) float
-        ``phi`` (m); ``phi < 0`` exactly where :func:`mjbem.models.held_points` is True.
+        ``phi`` (m); ``phi < 0`` exactly where :func:`mjbem.surfaces.held.held_points` is True.
     """
     v = np.asarray(points, dtype=float)
     n = np.asarray(normals, dtype=float)
@@ -141,7 +141,7 @@ class _Field:
     """The rule's held/free side of points near the fine surface, with the fine normals."""
 
     def __init__(self, fine_vertices, fine_faces, rule):
-        from mjbem.surfaces import _Projector
+        from mjbem.surfaces.build import _Projector
 
         self.projector = _Projector(np.asarray(fine_vertices, float), np.asarray(fine_faces, np.int64))
         self.rule = rule
@@ -182,7 +182,7 @@ def _sides(field, vertices, on_curve):
 def _conform(field, vertices, faces, on_curve, snap: bool = True):
     """One conforming pass (step 1 of the module docstring): ``(vertices, faces, on_curve)``
     with no edge whose endpoints lie strictly on opposite sides."""
-    from mjbem import fem_reference as fr
+    from mjbem.reference import fem as fr
 
     edges, _ = fr._edges_of(faces)
     s = _sides(field, vertices, on_curve)
@@ -340,7 +340,7 @@ def _improve_by_flips(vertices, faces, sides, max_angle_deg: float = _FLIP_BELOW
 def _boundary_samples(field, fine_vertices, fine_faces):
     """Points on the held-region boundary of the fine surface, ``(k, 3)``: crossings of the fine
     edges whose vertices lie on opposite sides (for distances to the boundary)."""
-    from mjbem import fem_reference as fr
+    from mjbem.reference import fem as fr
 
     fv = np.asarray(fine_vertices, float)
     edges, _ = fr._edges_of(np.asarray(fine_faces, np.int64))
@@ -405,7 +405,7 @@ def bisect_toward(vertices, faces, tree, h_far, h_near, grading, project):
     (vertices, faces) or None
         The refined mesh (old vertices first), or None when no triangle needs bisecting.
     """
-    from mjbem import fem_reference as fr
+    from mjbem.reference import fem as fr
 
     tri = vertices[faces]
     longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
@@ -447,10 +447,10 @@ def conforming_mesh(coarse_vertices, coarse_faces, fine_vertices, fine_faces, ru
         vertex is projected onto.
     fine_faces : (F, 3) int
     rule : list of dict
-        The held-region rule (:func:`mjbem.models.held_points`).
+        The held-region rule (:func:`mjbem.surfaces.held.held_points`).
     n_target : int, optional
         Wanted vertex count of the result: the base mesh is then remeshed from the fine surface
-        (:func:`mjbem.surfaces.remesh`) with the count that gives about ``n_target`` vertices
+        (:func:`mjbem.surfaces.build.remesh`) with the count that gives about ``n_target`` vertices
         (within ~8 %), and ``coarse_vertices`` only seeds the first guess.
     edge_ratio : float
         Edge length on the boundary as a fraction of ``h0`` (1 or more: conforming only).
@@ -464,7 +464,7 @@ def conforming_mesh(coarse_vertices, coarse_faces, fine_vertices, fine_faces, ru
     vertices : (m, 3) float
         On the fine surface (m).
     faces : (g, 3) int
-        Outward triangles; closed, manifold (checked with :func:`mjbem.meshcheck.check_surface`).
+        Outward triangles; closed, manifold (checked with :func:`mjbem.surfaces.meshcheck.check_surface`).
     fixed : (m,) bool
         Held vertices: those on the boundary and those inside the region (by the fine normals).
 
@@ -473,8 +473,8 @@ def conforming_mesh(coarse_vertices, coarse_faces, fine_vertices, fine_faces, ru
     ValueError
         Bad arguments, or a result with a triangle sharper than ``min_angle_deg``.
     """
-    from mjbem.meshcheck import check_surface
-    from mjbem.surfaces import remesh
+    from mjbem.surfaces.meshcheck import check_surface
+    from mjbem.surfaces.build import remesh
 
     cv, cf = check_surface(coarse_vertices, coarse_faces)
     fv, ff = check_surface(fine_vertices, fine_faces)

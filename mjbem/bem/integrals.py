@@ -6,7 +6,7 @@ For a collocation point ``x`` and a flat triangle with unit normal ``n`` and a q
     G[x, node_a] += A sum_q w_q phi_a(y_q) u*(x, y_q)          (mu = 1)
     H[x, vertex_a] += A sum_q w_q phi_a(y_q) p*(x, y_q; n)
 
-into the 3 x 3 blocks of the dense BEM matrices. The kernels are those of :mod:`mjbem.kelvin`
+into the 3 x 3 blocks of the dense BEM matrices. The kernels are those of :mod:`mjbem.bem.kelvin`
 (whose NumPy versions the tests compare against); here they are fused with the quadrature sum in
 compiled loops, because the far field is ``n_vertices * n_faces * 7`` kernel evaluations
 (2e7 at 1200 vertices): NumPy's temporaries made that 6x slower than this.

@@ -37,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .meshcheck import as_points
+from mjbem.surfaces.meshcheck import as_points
 
 __all__ = ["PressureMask", "vertex_adjacency", "SUPPORT_WIDTHS", "DEFAULT_SCALE"]
 

@@ -1,11 +1,11 @@
 """A converged fine FEM reference for the "clamped body with a smooth patch load" benchmark.
 
-The BEM operator (:mod:`mjbem.bem`) is cross-checked against an independent peer: the same
+The BEM operator (:mod:`mjbem.bem.operator`) is cross-checked against an independent peer: the same
 elastostatic problem solved by the finite element method with quadratic tetrahedra.
 
 The benchmark (:class:`ClampPatchProblem`, defined here and nowhere else)
     A smooth closed body: a sphere of radius 0.05 m, or the organ-like bean of
-    :func:`mjbem.shapes.organ_like` with length 0.1 m. Every surface point with ``x < x_clamp``
+    :func:`mjbem.surfaces.shapes.organ_like` with length 0.1 m. Every surface point with ``x < x_clamp``
     (the leftmost ``clamp_fraction`` = 22 % of the body's x extent) is held, ``u = 0``. The rest
     of the surface carries the traction field ``t(y) = p0 exp(-(|y - c| / w)^2) d``: a Gaussian
     patch of width ``w = 0.2 * size`` and peak ``p0 = 1 kPa`` centred on the surface point ``c``
@@ -38,7 +38,7 @@ The FEM (:func:`reference_displacement`)
       boundary) is read from the quadratic trace on the nearest curved boundary facet.
     * Optionally (``extrapolate=True``) Richardson extrapolation of two levels, ``2 u_k - u_k-1``.
 
-    The FEM solution is computed for ``E = 1`` and cached on disk with :mod:`mjbem.cache`;
+    The FEM solution is computed for ``E = 1`` and cached on disk with :mod:`mjbem.bem.cache`;
     displacement scales exactly with ``1 / E``.
 
 Limits
@@ -47,7 +47,7 @@ Limits
     ``ValueError`` is raised for ``nu >= 0.4999``; a mixed (Taylor-Hood P2-P1) formulation would be
     needed there (not implemented).
 
-Convergence (``python -m mjbem.fem_reference``): see :func:`convergence_study` and the table
+Convergence (``python -m mjbem.reference.fem``): see :func:`convergence_study` and the table
 above :data:`DEFAULT_REFINEMENT`.
 
 The BEM side (:func:`bem_vs_fem_error`)
@@ -76,7 +76,7 @@ from functools import cached_property
 import numpy as np
 
 from mjbem._optional import require
-from mjbem.shapes import geodesic_sphere, organ_like, organ_map
+from mjbem.surfaces.shapes import geodesic_sphere, organ_like, organ_map
 
 __all__ = [
     "ClampPatchProblem",
@@ -94,7 +94,7 @@ __all__ = [
 
 #: Clamp-edge refinement level of :func:`reference_displacement` by default: edges of 0.25 mm
 #: at the clamp curve of a 10 cm body. The FEM converges at first order in that edge length;
-#: ``python -m mjbem.fem_reference`` (relative L2 change at the free vertices of the 1212-vertex
+#: ``python -m mjbem.reference.fem`` (relative L2 change at the free vertices of the 1212-vertex
 #: BEM mesh from the previous level; 2 shared cores):
 #:
 #: ======  ====  =====  ==========  =====  ==========  ============  ===========
@@ -182,8 +182,8 @@ class ClampPatchProblem:
     Parameters
     ----------
     shape : {"sphere", "organ"}
-        ``"sphere"``: :func:`mjbem.shapes.geodesic_sphere` of radius ``size / 2``;
-        ``"organ"``: :func:`mjbem.shapes.organ_like` of length ``size``.
+        ``"sphere"``: :func:`mjbem.surfaces.shapes.geodesic_sphere` of radius ``size / 2``;
+        ``"organ"``: :func:`mjbem.surfaces.shapes.organ_like` of length ``size``.
     size : float
         Length of the body along x (m); 0.1 by default (a 5 cm radius sphere, a 10 cm organ).
     clamp_fraction : float
@@ -283,7 +283,7 @@ class ClampPatchProblem:
         """Unit-sphere points that :meth:`surface_map` takes to ``surface(frequency)``."""
         if self.shape == "sphere":
             return vertices / (0.5 * self.size)
-        from mjbem import shapes
+        from mjbem.surfaces import shapes
 
         unit = shapes.organ_like_parameters(frequency)
         if not np.allclose(self.surface_map(unit), vertices, rtol=0, atol=1e-12 * self.size):
@@ -1174,7 +1174,7 @@ def _locate_on_facets(facet_points, points, candidates: int = 8, newton_steps: i
 
 def _cache_key(problem: ClampPatchProblem, poisson_ratio: float, refinement: int,
                base_frequency: int | None = None) -> str:
-    from mjbem import cache
+    from mjbem.bem import cache
 
     base_frequency = _BASE_FREQUENCY if base_frequency is None else int(base_frequency)
     p = problem.key()
@@ -1195,8 +1195,8 @@ def fem_solution(problem: ClampPatchProblem, poisson_ratio: float,
                  refinement: int = DEFAULT_REFINEMENT, *, base_frequency: int | None = None,
                  use_cache: bool = True, verbose: bool = False) -> FemSolution:
     """The FEM solution of ``problem`` for ``E = 1`` (see :func:`solve_fem`), cached on disk
-    with :mod:`mjbem.cache` (``$MJBEM_CACHE_DIR`` or ``~/.cache/mjbem``)."""
-    from mjbem import cache
+    with :mod:`mjbem.bem.cache` (``$MJBEM_CACHE_DIR`` or ``~/.cache/mjbem``)."""
+    from mjbem.bem import cache
 
     _check_material(None, poisson_ratio)
     key = _cache_key(problem, poisson_ratio, refinement, base_frequency)
@@ -1270,14 +1270,14 @@ def bem_vs_fem_error(problem: ClampPatchProblem, frequency: int, young_modulus: 
                      graded: bool = False) -> float:
     """Relative L2 error of the BEM surface displacement against the FEM reference.
 
-    The BEM (:func:`mjbem.bem.solve_mixed`) is solved on ``problem.surface(frequency,
+    The BEM (:func:`mjbem.bem.operator.solve_mixed`) is solved on ``problem.surface(frequency,
     conforming=conforming, graded=graded)`` with ``fixed = problem.clamped(vertices)``,
     ``u_fixed = 0`` and ``t_free = problem.traction`` at the vertices; the error is
     ``|u_bem - u_fem| / |u_fem|`` over the free vertices. The graded mesh solves the same
     continuum problem as the FEM (the held region is exactly ``x <= x_clamp``) and resolves the
     clamp edge; on a plain mesh the held region ends short of the clamp plane.
     """
-    from mjbem import bem
+    from mjbem.bem import operator as bem
 
     vertices, faces = problem.surface(frequency, conforming=conforming, graded=graded)
     fixed = problem.clamped(vertices)
@@ -1289,7 +1289,7 @@ def bem_vs_fem_error(problem: ClampPatchProblem, frequency: int, young_modulus: 
 
 
 # --------------------------------------------------------------------------------------------
-# Convergence study: python -m mjbem.fem_reference
+# Convergence study: python -m mjbem.reference.fem
 # --------------------------------------------------------------------------------------------
 
 

@@ -1,0 +1,143 @@
+"""Organ model folders: ``models/<organ>/`` (or a folder of the user's) read back as an
+:class:`OrganModel` (meshes, held region, material); ``mjbem.models.load`` is :func:`load`.
+
+A folder holds ``organ.json`` (material defaults, fixed region as coarse vertex indices and as
+a geometric rule, sizes, quality), ``surfaces.npz`` (fine and coarse meshes), ``volume.npz``
+(the segmentation, bit-packed, to rebuild other resolutions), ``coarse.obj`` (for viewing) and
+``README.md``. :mod:`mjbem.organ.anatomy` builds the shipped ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from mjbem.surfaces import build as _surfaces
+from mjbem.surfaces.held import fixed_vertices, held_points
+
+__all__ = ["OrganModel", "fixed_vertices", "held_points", "load", "MODELS_DIR", "FORMAT_VERSION"]
+
+#: Version of the folder format written by :func:`mjbem.organ.anatomy.build`.
+FORMAT_VERSION = 1
+
+
+def _models_dir() -> Path:
+    """The repository's ``models/`` folder in a source checkout (editable install), else the
+    copy installed with the package (``mjbem/_models/``, package data of a wheel)."""
+    source = Path(__file__).resolve().parents[2] / "models"
+    if (source / "scenes").is_dir():
+        return source
+    return Path(__file__).resolve().parents[1] / "_models"
+
+
+#: Folder of the organ models, instruments and scenes (``models/`` of the repository).
+MODELS_DIR = _models_dir()
+
+
+@dataclass(frozen=True, eq=False)
+class OrganModel:
+    """An organ model read from ``models/<name>/``.
+
+    Attributes
+    ----------
+    name : str
+    surfaces : mjbem.surfaces.build.OrganSurfaces
+        With ``surfaces.fixed`` set.
+    fixed : (n_coarse,) bool
+        Held coarse vertices.
+    material : dict
+        ``young_modulus`` (Pa), ``poisson_ratio``, ``density`` (kg/m^3), ``preset``.
+    meta : dict
+        The folder's ``organ.json``.
+    """
+
+    name: str
+    surfaces: _surfaces.OrganSurfaces
+    fixed: np.ndarray
+    material: dict
+    meta: dict
+
+def _read_volume(path):
+    with np.load(path) as data:
+        shape = tuple(int(s) for s in data["shape"])
+        mask = np.unpackbits(data["bits"], count=int(np.prod(shape))).astype(bool).reshape(shape)
+        return mask, data["spacing"].copy(), data["origin"].copy()
+
+def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: float = 1.0,
+         seed: int = 0, root=None, conform_held: bool = False) -> OrganModel:
+    """Read an organ model folder.
+
+    Parameters
+    ----------
+    name_or_dir : str or path
+        An organ name (``"liver"``, ``"kidney"``: the folder under ``root``) or a folder.
+    coarse_vertices : int, optional
+        Another coarse resolution: rebuilt from the stored volume (seconds), with the fixed
+        region recomputed from its rule. Default: the stored coarse mesh.
+    particle_density : float
+        rho of the particle surface (>= 1).
+    seed : int
+        Particle sampling seed.
+    root : path, optional
+        Folder holding the organ folders; default :data:`MODELS_DIR`.
+    conform_held : bool
+        Replace the coarse mesh by one of about the same vertex count whose edges follow the
+        fixed region's boundary (:func:`mjbem.surfaces.conform.conforming_mesh`), held = on the boundary
+        or inside by the fine surface's normals (seconds). Default False: the stored (or
+        rebuilt) mesh, held where the rule selects its vertices.
+
+    Returns
+    -------
+    OrganModel
+    """
+    folder = Path(name_or_dir)
+    if not (folder / "organ.json").is_file():
+        folder = Path(root or MODELS_DIR) / str(name_or_dir)
+    if not (folder / "organ.json").is_file():
+        raise FileNotFoundError(
+            f"no organ model at {folder}: build it with `python -m mjbem.models --out {folder.parent}`"
+        )
+    meta = json.loads((folder / "organ.json").read_text())
+    stored = int(meta["coarse"]["n_vertices"])
+    if coarse_vertices is None or int(coarse_vertices) == stored:
+        with np.load(folder / meta["files"]["surfaces"]) as data:
+            fv, ff = data["fine_vertices"].astype(np.float64), data["fine_faces"].astype(np.int64)
+            cv, cf = data["coarse_vertices"], data["coarse_faces"].astype(np.int64)
+        surf = _surfaces_from_arrays(fv, ff, cv, cf, particle_density, seed)
+        held = np.zeros(cv.shape[0], dtype=bool)
+        held[np.asarray(meta["fixed"]["vertices"], dtype=np.int64)] = True
+    else:
+        mask, spacing, origin = _read_volume(folder / meta["files"]["volume"])
+        surf = _surfaces.from_volume(mask, spacing, int(coarse_vertices), origin=origin,
+                                     particle_density=particle_density, seed=seed)
+        held = fixed_vertices(surf.coarse.vertices, surf.coarse.faces, meta["fixed"]["rule"])
+    if conform_held:
+        from mjbem.surfaces.conform import conforming_mesh
+
+        fv = np.asarray(surf.fine.vertices, dtype=np.float64)
+        ff = np.asarray(surf.fine.faces, dtype=np.int64)
+        cv = np.asarray(surf.coarse.vertices, dtype=np.float64)
+        cv, cf, held = conforming_mesh(cv, np.asarray(surf.coarse.faces, dtype=np.int64), fv, ff,
+                                       meta["fixed"]["rule"], n_target=len(cv))
+        surf = _surfaces_from_arrays(fv, ff, cv, cf, particle_density, seed)
+    surf = dataclasses.replace(surf, fixed=held)
+    return OrganModel(name=meta["name"], surfaces=surf, fixed=held, material=dict(meta["material"]), meta=meta)
+
+
+def _surfaces_from_arrays(fv, ff, cv, cf, particle_density, seed):
+    """OrganSurfaces from stored meshes (no remeshing), checked on the way in."""
+    fv, ff = _surfaces.check_surface(fv, ff)
+    cv, cf = _surfaces.check_surface(cv, cf)
+    fine = trimesh.Trimesh(fv, ff, process=False)
+    coarse = trimesh.Trimesh(cv, cf, process=False)
+    particles, pmap, rmap = _surfaces._particles_and_maps(coarse, fine, particle_density, seed, {})
+    return _surfaces.OrganSurfaces(
+        fine=fine, coarse=coarse, particles=particles, particle_map=pmap, render_map=rmap,
+        fine_quality=_surfaces.mesh_quality(fv, ff), coarse_quality=_surfaces.mesh_quality(cv, cf),
+        max_deviation=_surfaces._deviation(cv, cf, fv, ff),
+    )

@@ -1,0 +1,84 @@
+"""Held regions: where an organ is attached (ligaments, a support), as geometric rules.
+
+A rule is a list of regions (their union); :func:`held_points` evaluates it on surface points
+with their outward normals, :func:`fixed_vertices` on a mesh's vertices.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["fixed_vertices", "held_points"]
+
+
+def fixed_vertices(vertices, faces, rule) -> np.ndarray:
+    """Evaluate a geometric fixed-region rule on a mesh's vertices.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Mesh vertices (m) in the organ frame.
+    faces : (f, 3) int
+        Outward triangles (for the vertex normals: area-weighted face normals).
+    rule : list of dict
+        See :func:`held_points`.
+
+    Returns
+    -------
+    (n,) bool
+        True on held vertices.
+    """
+    from mjbem.surfaces.build import _vertex_normals
+
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    return held_points(v, _vertex_normals(v, f), rule)
+
+
+def held_points(points, normals, rule) -> np.ndarray:
+    """Evaluate a geometric fixed-region rule on surface points with their outward normals.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        Surface points (m) in the organ frame.
+    normals : (m, 3) float
+        Their outward unit normals (used by regions with a ``normal`` condition).
+    rule : list of dict
+        Union of regions. Each region has a ``kind`` and its parameters (m):
+
+        - ``"ball"``: ``centre`` (3,), ``radius``: ``|x - centre| < radius``;
+        - ``"slab"``: ``point``, ``direction``, ``half_width``: ``|(x - point) . d| < half_width``;
+        - ``"halfspace"``: ``point``, ``direction``: ``(x - point) . d > 0``;
+        - ``"all"``: every point;
+
+        and optionally ``normal`` (3,) with ``min_cos``: only points whose outward unit normal
+        ``n`` has ``n . normal / |normal| > min_cos``. Other keys (``name``) are ignored.
+
+    Returns
+    -------
+    (m,) bool
+        True on held points.
+    """
+    v = np.asarray(points, dtype=float)
+    normals = np.asarray(normals, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 3 or normals.shape != v.shape:
+        raise ValueError(f"points and normals must both be (m, 3); got {v.shape} and {normals.shape}")
+    held = np.zeros(v.shape[0], dtype=bool)
+    for region in rule:
+        kind = region.get("kind")
+        if kind == "ball":
+            inside = np.linalg.norm(v - np.asarray(region["centre"]), axis=1) < region["radius"]
+        elif kind in ("slab", "halfspace"):
+            d = np.asarray(region["direction"], dtype=float)
+            s = (v - np.asarray(region["point"])) @ (d / np.linalg.norm(d))
+            inside = np.abs(s) < region["half_width"] if kind == "slab" else s > 0.0
+        elif kind == "all":
+            inside = np.ones(v.shape[0], dtype=bool)
+        else:
+            raise ValueError(f"unknown fixed-region kind {kind!r} (ball, slab, halfspace, all)")
+        if "normal" in region:
+            n = np.asarray(region["normal"], dtype=float)
+            inside &= normals @ (n / np.linalg.norm(n)) > float(region.get("min_cos", 0.0))
+        held |= inside
+    return held
