@@ -35,8 +35,10 @@ Rewards
 Rendering
     ``render_mode="rgb_array"``: an offscreen :class:`mujoco.Renderer` (``width`` x
     ``height``, camera ``camera``, shadows off), the deformed organ meshes uploaded before each
-    frame. ``render_mode="human"``: MuJoCo's passive viewer; it needs a display and raises
-    ``RuntimeError`` at construction where there is none.
+    frame. ``render_mode="human"``: a ``width`` x ``height`` window (:mod:`mjbem.envs.viewer`:
+    drawn at up to 60 Hz on a thread that owns GLFW, from a copy of the state made at each
+    step; X and GLFW errors are recorded, not fatal); it needs a display and raises
+    ``RuntimeError`` at construction where there is none. ``close()`` closes it.
 Pickling
     An environment pickles as its constructor arguments and its random generator: the copy is
     a fresh environment (rebuilt, not mid-episode) whose next ``reset()`` continues the same
@@ -420,6 +422,12 @@ class OrganEnv(gym.Env):
                 "render_mode='human' opens MuJoCo's viewer and needs a display (DISPLAY / "
                 "WAYLAND_DISPLAY is not set on this machine); use render_mode='rgb_array' to "
                 "render offscreen (MUJOCO_GL=egl or osmesa)")
+        if (render_mode == "human" and image_observation
+                and os.environ.get("MUJOCO_GL", "glfw").lower() == "glfw"):
+            raise ValueError(
+                "render_mode='human' with image_observation=True needs an offscreen GL backend "
+                "for the images (MUJOCO_GL=egl or osmesa): with MUJOCO_GL=glfw the images would "
+                "use GLFW on this thread while the viewer's thread owns it")
         self.render_mode = render_mode
         self.width, self.height = _size("width", width), _size("height", height)
         self.image_observation = bool(image_observation)
@@ -699,19 +707,10 @@ class OrganEnv(gym.Env):
         return r
 
     def _upload_meshes(self) -> None:
-        """Bring every renderer's copy of the organ meshes up to date: the plugin writes the
-        deformed meshes and uploads them to the first renderer's context; the others get the
-        same meshes uploaded here."""
-        import mujoco
-
-        renderers = list(self._renderers.values())
-        if not renderers:
-            return
-        if self.plugin.update_render_mesh(renderers[0]):
-            for r in renderers[1:]:
-                for h in self.plugin.organs.values():
-                    if h.mesh_id >= 0:
-                        mujoco.mjr_uploadMesh(self.model, r._mjr_context, h.mesh_id)
+        """Bring every renderer's copy of the organ meshes up to date (the plugin rewrites a
+        moved mesh once and uploads it to each GL context that has not had it yet)."""
+        for r in self._renderers.values():
+            self.plugin.update_render_mesh(r)
 
     def _render_camera(self, width, height) -> np.ndarray:
         r = self._renderer(width, height)
@@ -733,25 +732,40 @@ class OrganEnv(gym.Env):
         return self._render_human()
 
     def _render_human(self):
-        import mujoco.viewer
+        """Open the viewer (:class:`mjbem.envs.viewer.Viewer`: its own thread owns GLFW) on the
+        first call, then hand it a copy of the state and the deformed meshes. Once the user
+        closed the window it stays closed (``render()`` returns None); an error that ended the
+        viewer raises ``RuntimeError`` here."""
+        from .viewer import OrganSync, Viewer
 
-        if self._viewer is None or not self._viewer.is_running():
-            self._viewer = mujoco.viewer.launch_passive(self.model, self.data)
-        changed = self.plugin.update_render_mesh(None)
-        if changed:
-            for h in self.plugin.organs.values():
-                if h.mesh_id >= 0:
-                    self._viewer.update_mesh(h.mesh_id)
-        self._viewer.sync()
+        if self._viewer is None:
+            self._viewer = Viewer(self.model, title=f"mjbem {type(self).__name__}",
+                                  width=self.width, height=self.height, camera=self.camera)
+            self._viewer_sync = OrganSync(self.plugin, self._viewer)
+        v = self._viewer
+        if not v.is_running():
+            if v.failure is not None:
+                raise RuntimeError(f"the viewer stopped: {v.failure!r}") from v.failure
+            return None
+        # a copy of the state and a snapshot of the organs (cheap); the viewer's thread
+        # computes and uploads the deformed meshes
+        self._viewer_sync(self.data)
         return None
 
+    @property
+    def viewer(self):
+        """The ``render_mode="human"`` viewer (:class:`mjbem.envs.viewer.Viewer`), once open."""
+        return self._viewer
+
     def close(self):
+        """Free the renderers and close the viewer (idempotent; returns within the viewer's
+        close timeout)."""
         for r in self._renderers.values():
             r.close()
         self._renderers = {}
-        if self._viewer is not None:
-            self._viewer.close()
-            self._viewer = None
+        v, self._viewer = self._viewer, None
+        if v is not None:
+            v.close()
 
     # -- pickling --------------------------------------------------------------------------------
 

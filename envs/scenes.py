@@ -68,8 +68,10 @@ def task_spec(scene, *, cameras=(), marker_rgba=(0.1, 0.9, 0.2, 0.9), marker_siz
     import mujoco
     import numpy as np
 
+    from mjbem.plugin.scene import spec_from_file
+
     path = scene_path(scene)
-    spec = mujoco.MjSpec.from_file(str(path))
+    spec = spec_from_file(path)        # MuJoCo's empty-prefix attach warning left out
     for text in spec.texts:
         if not text.name.startswith("mjbem:organ:"):
             continue

@@ -46,8 +46,8 @@ class ForcePanel:
     ----------
     times : (k,) float
         s.
-    forces : (k,) float
-        Force magnitude (N) at each time.
+    forces : (k,) float, or dict of str -> (k,) float
+        Force magnitude (N) at each time; a dict draws one labelled curve per instrument.
     height : int
         Panel height (pixels), usually the video's.
     width : int, optional
@@ -68,14 +68,21 @@ class ForcePanel:
         import matplotlib.pyplot as plt
 
         self.times = np.asarray(times, dtype=float)
-        forces = np.asarray(forces, dtype=float)
-        if self.times.shape != forces.shape or self.times.ndim != 1 or len(self.times) == 0:
-            raise ValueError(f"times and forces must be equal, non-empty 1-D arrays, got "
-                             f"{self.times.shape} and {forces.shape}")
+        curves = ({str(k): np.asarray(v, dtype=float) for k, v in forces.items()}
+                  if isinstance(forces, dict) else {"|F| (N)": np.asarray(forces, dtype=float)})
+        if not curves:
+            raise ValueError("forces must hold at least one curve")
+        for label, f in curves.items():
+            if self.times.shape != f.shape or self.times.ndim != 1 or len(self.times) == 0:
+                raise ValueError(f"times and forces[{label!r}] must be equal, non-empty 1-D arrays, "
+                                 f"got {self.times.shape} and {f.shape}")
+        forces = np.concatenate(list(curves.values()))
         width = height if width is None else width
         dpi = 100
         fig, ax = plt.subplots(figsize=(width / dpi, height / dpi), dpi=dpi)
-        ax.plot(self.times, forces, color="tab:blue", lw=1.5, label="|F| (N)")
+        colours = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+        for i, (label, f) in enumerate(curves.items()):
+            ax.plot(self.times, f, color=colours[i % len(colours)], lw=1.5, label=label)
         if target is not None:
             ax.plot(self.times, np.broadcast_to(target, self.times.shape), "k--", lw=1, label="target")
         if limit is not None:

@@ -136,6 +136,42 @@ class Script:
                 self._to("done", t)
 
 
+class CompileWatch:
+    """Seconds numba holds its compiler lock (compiling, or loading a kernel from its cache) while
+    the block runs, from numba's ``numba:compiler_lock`` events: the steps that compiled are
+    told apart from the steady state."""
+
+    def __init__(self):
+        self.seconds = 0.0
+        self._depth = 0
+        self._start = 0.0
+
+    def on_start(self, event):
+        if self._depth == 0:
+            self._start = time.perf_counter()
+        self._depth += 1
+
+    def on_end(self, event):
+        self._depth -= 1
+        if self._depth == 0:
+            self.seconds += time.perf_counter() - self._start
+
+    def __enter__(self):
+        from numba.core import event
+
+        self._listener = type("_Listener", (event.Listener,),
+                              {"on_start": lambda _, e: self.on_start(e),
+                               "on_end": lambda _, e: self.on_end(e)})()
+        event.register("numba:compiler_lock", self._listener)
+        return self
+
+    def __exit__(self, *exc):
+        from numba.core import event
+
+        event.unregister("numba:compiler_lock", self._listener)
+        return False
+
+
 def _summary(name, values_s):
     v = np.asarray(values_s) * 1e6
     return f"  {name}: median {np.median(v):.0f} us, p90 {np.percentile(v, 90):.0f} us, max {v.max():.0f} us"
@@ -193,19 +229,23 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
     rows = []
     t, k = 0.0, 0
     wall0 = time.perf_counter()
-    while script.phase != "done" and t < max_time:
-        probe_f = np.linalg.norm(data.sensor("liver_probe_force").data)
-        script(t, dt, probe_f)
-        plugin.step()
-        t += dt
-        rows.append((t, *data.sensor("liver_probe_force").data, *data.sensor("liver_grasper_force").data,
-                     int(coupling.stats.get("grasped", 0)), script.phase,
-                     plugin.timings["mujoco"], plugin.timings["organs"]))
-        if renderer is not None and k % frame_every == 0:
-            plugin.update_render_mesh(renderer)
-            renderer.update_scene(data, camera="overview")
-            frames.append(renderer.render().copy())
-        k += 1
+    with CompileWatch() as compiles:
+        while script.phase != "done" and t < max_time:
+            probe_f = np.linalg.norm(data.sensor("liver_probe_force").data)
+            script(t, dt, probe_f)
+            before = compiles.seconds
+            plugin.step()
+            t += dt
+            rows.append((t, *data.sensor("liver_probe_force").data,
+                         *data.sensor("liver_grasper_force").data,
+                         int(coupling.stats.get("grasped", 0)), script.phase,
+                         plugin.timings["mujoco"], plugin.timings["organs"],
+                         compiles.seconds - before))
+            if renderer is not None and k % frame_every == 0:
+                plugin.update_render_mesh(renderer)
+                renderer.update_scene(data, camera="overview")
+                frames.append(renderer.render().copy())
+            k += 1
     wall = time.perf_counter() - wall0
     if renderer is not None:
         renderer.close()
@@ -217,6 +257,7 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
     phases = np.array([r[8] for r in rows])
     mujoco_s = np.array([r[9] for r in rows])
     organs_s = np.array([r[10] for r in rows])
+    compile_s = np.array([r[11] for r in rows])
     for name, a in (("probe force", probe), ("grasper force", grasper)):
         if not np.all(np.isfinite(a)):
             raise RuntimeError(f"the episode produced a non-finite {name}")
@@ -226,14 +267,15 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
     if frames:
         from mjbem.envs.video import ForcePanel, side_by_side, write_video
 
-        total = np.linalg.norm(probe, axis=1) + np.linalg.norm(grasper, axis=1)
-        panel = ForcePanel(np.r_[0.0, times[::frame_every]], np.r_[0.0, total[::frame_every]],
-                           height, width, title="liver: |F| on probe + grasper")
-        written_video = write_video(video, (side_by_side(f, panel.frame(i)) for i, f in enumerate(frames)),
+        curves = {f"{name} |F| (N)": np.r_[0.0, np.linalg.norm(f, axis=1)[::frame_every]]
+                  for name, f in (("probe", probe), ("grasper", grasper))}
+        panel = ForcePanel(np.r_[0.0, times[::frame_every]], curves, height, width,
+                           title="liver: force on each instrument")
+        written_video = write_video(video, (side_by_side(f, panel.frame(i + 1)) for i, f in enumerate(frames)),
                                     fps=FPS)
 
-    _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s, organs_s, wall, k,
-            written_trace, written_video, why, len(frames))
+    _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s, organs_s, compile_s,
+            wall, k, written_trace, written_video, why, len(frames))
     return {"times": times, "probe_force": probe, "grasper_force": grasper, "grasped": grasped,
             "phases": phases, "mujoco_s": mujoco_s, "organs_s": organs_s,
             "video": written_video, "trace": written_trace}
@@ -253,8 +295,8 @@ def _write_trace(path, times, probe, grasper, grasped, phases):
     return path
 
 
-def _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s, organs_s, wall,
-            steps, trace, video, why, n_frames):
+def _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s, organs_s, compile_s,
+            wall, steps, trace, video, why, n_frames):
     p = lambda *a: print(*a, file=out)  # noqa: E731
     fp, fg = np.linalg.norm(probe, axis=1), np.linalg.norm(grasper, axis=1)
     p(f"mjbem main job: scripted press and grasp on {scene.name}, {steps} MuJoCo steps of "
@@ -280,8 +322,10 @@ def _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s,
     else:
         p(f"  grasp: nothing grasped (max grasper force {fg.max():.3f} N)")
     touching = (fp > 0) | (fg > 0)
-    later = np.arange(len(times)) > 0
-    p(f"  per MuJoCo step (the first, {organs_s[0]:.2f} s, loads the compiled kernels: left out):")
+    compiled = compile_s > 0
+    later = ~compiled
+    p(f"  per MuJoCo step ({compiled.sum()} steps compiled or loaded kernels, "
+      f"{compile_s.sum():.2f} s of numba: left out):")
     p(_summary("MuJoCo's own step", mujoco_s[later]))
     if (touching & later).any():
         p(_summary("organ update, instruments touching", organs_s[touching & later]))

@@ -49,8 +49,16 @@ def kelvin_error(shape, frequency, nu):
     return np.linalg.norm(edges, axis=2).mean(), relative_error(u, u_exact, ~fixed)
 
 
-@pytest.mark.parametrize("nu", POISSON_RATIOS)
-@pytest.mark.parametrize("shape", ["sphere", "organ"])
+#: The organ's refinements go to 1212 vertices (dense solves of 3636 unknowns, per nu): slow.
+#: The sphere's (up to 492 vertices) at nu = 0.3 and at the incompressible limit keep the
+#: convergence check in the fast loop; its other ratios run with the slow tests.
+FAST_SPHERE_NUS = (0.3, 0.5)
+SHAPE_NU = [pytest.param(shape, nu, id=f"{shape}-{nu}",
+                         marks=[] if shape == "sphere" and nu in FAST_SPHERE_NUS else [pytest.mark.slow])
+            for shape in ("sphere", "organ") for nu in POISSON_RATIOS]
+
+
+@pytest.mark.parametrize("shape, nu", SHAPE_NU)
 def test_kelvin_convergence_order(shape, nu):
     """Linear elements with smooth data converge at O(h^2). The fitted slope over four
     refinements comes out 2.0-2.2 on the sphere and above 2 on the organ (whose coarsest mesh
@@ -61,6 +69,7 @@ def test_kelvin_convergence_order(shape, nu):
     assert np.all(np.diff(err) < 0), f"{shape} nu={nu}: errors not decreasing: {err}"
 
 
+@pytest.mark.slow  # BEM solves at 812 and 1212 vertices per nu
 @pytest.mark.parametrize("nu", POISSON_RATIOS)
 def test_kelvin_figures_on_organ(nu):
     """The issue's figures on the non-convex organ-like body: below 3e-3 at ~800 vertices and
@@ -72,7 +81,7 @@ def test_kelvin_figures_on_organ(nu):
     assert err_1200 < 1.5e-3, f"nu={nu}: error {err_1200:.2e} at 1212 vertices (goal 1.5e-3)"
 
 
-@pytest.mark.parametrize("nu", [0.3, 0.5])
+@pytest.mark.parametrize("nu", [pytest.param(0.3, marks=pytest.mark.slow), 0.5])
 def test_rigid_motion_is_reproduced(nu):
     """A rigid motion (translation + infinitesimal rotation) on the held part with zero traction
     elsewhere moves the whole body rigidly, without tractions. Translations are exact by the
@@ -93,6 +102,7 @@ def test_rigid_motion_is_reproduced(nu):
         assert t_err < 10 * tol, f"reaction of a rigid motion {t_err:.2e} of E|u|/L"
 
 
+@pytest.mark.slow  # a compliance at 812 vertices, uncached
 def test_compliance_reciprocity_improves_with_refinement():
     """Betti: the exact compliance of a held body is symmetric. Collocation is not a Galerkin
     method, so the discrete one is only nearly so; the asymmetry must be small (measured 0.9 %

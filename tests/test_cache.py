@@ -3,6 +3,7 @@
 import json
 import os
 import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -57,7 +58,7 @@ def test_key_sensitivity():
     a = np.linspace(0.0, 1.0, 12).reshape(4, 3)
     base = cache.cache_key(a, 0.3, 5, "v1")
     assert base == cache.cache_key(a.copy(), 0.3, 5, "v1")
-    assert len(base) == 64 and int(base, 16) >= 0
+    assert re.fullmatch(r"[0-9a-f]{64}", base), base  # a SHA-256 hex digest
     b = a.copy()
     b.reshape(-1).view(np.uint8)[17] ^= 1  # one bit of one byte
     assert cache.cache_key(b, 0.3, 5, "v1") != base

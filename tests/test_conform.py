@@ -42,7 +42,7 @@ def coarse():
 
 
 def _normals(v, f):
-    from mjbem.surfaces.build import _vertex_normals
+    from mjbem.surfaces.quality import vertex_normals as _vertex_normals
 
     n = _vertex_normals(v, f)
     return n / np.linalg.norm(n, axis=1, keepdims=True)
@@ -85,7 +85,7 @@ def test_conforming_mesh_follows_the_cap(fine, coarse):
     np.testing.assert_array_equal(fixed, on | (x > 0))
     # Graded: the edges along the curve are well below the base mesh's (0.3 h0, bisection
     # stops within a factor 1.4).
-    h0 = conform._mean_edge(*coarse)
+    h0 = conform.mean_edge(*coarse)
     e = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
     at_curve = on[edges[:, 0]] & on[edges[:, 1]]
     assert np.median(e[at_curve]) < 0.6 * h0

@@ -23,7 +23,7 @@ from mjbem.plugin.coupling import (
     solve_contacts,
 )
 
-from mjbem.bench.cases import GRASPER_FILE, GRASPER_SCENE
+from mjbem.reference.scenes import GRASPER_FILE, GRASPER_SCENE
 from organ_fixtures import (
     MOCAP_PROBE,
     PROBE_RADIUS,
@@ -140,7 +140,11 @@ def test_line_interval_matches_sampling(kind):
 
 @pytest.mark.parametrize("kind", sorted(_SIZES))
 def test_compiled_geometry_matches_numpy(kind):
-    from mjbem.plugin.coupling import _line_interval_fast, _outward_normal_fast, outward_normal
+    """The compiled geometry the step uses against its NumPy reference (tests/plugin_reference)."""
+    import plugin_reference as numpy_ref
+
+    from mjbem.plugin.geometry import line_interval as compiled_interval
+    from mjbem.plugin.geometry import outward_normal as compiled_normal
 
     rng = np.random.default_rng(10 + kind)
     size = np.array(_SIZES[kind])
@@ -149,17 +153,17 @@ def test_compiled_geometry_matches_numpy(kind):
     P = rng.normal(size=(300, 3)) * 0.5
     N = rng.normal(size=(300, 3))
     N /= np.linalg.norm(N, axis=1, keepdims=True)
-    a, b = line_interval(kind, size, pos, R, P, N), _line_interval_fast(kind, size, pos, R, P, N)
+    a, b = numpy_ref.line_interval(kind, size, pos, R, P, N), compiled_interval(kind, size, pos, R, P, N)
     np.testing.assert_allclose(a[0], b[0], atol=1e-12)
     np.testing.assert_allclose(a[1], b[1], atol=1e-12)
-    np.testing.assert_allclose(outward_normal(kind, size, pos, R, P), _outward_normal_fast(kind, size, pos, R, P),
-                               atol=1e-12)
+    np.testing.assert_allclose(numpy_ref.outward_normal(kind, size, pos, R, P),
+                               compiled_normal(kind, size, pos, R, P), atol=1e-12)
 
 
 def test_compiled_winding_number_matches_numpy():
     """The compiled inside test of the onset check (winding number of the rest surface) against
     the same formula in NumPy, for points inside, outside and near the surface."""
-    from mjbem.plugin.coupling import _compiled_geometry
+    from mjbem.plugin.kernels import winding
 
     organ = organ_like_organ(frequency=5)
     v = np.asarray(organ.surfaces.coarse.vertices)
@@ -167,7 +171,6 @@ def test_compiled_winding_number_matches_numpy():
     rng = np.random.default_rng(5)
     lo, hi = v.min(axis=0), v.max(axis=0)
     pts = rng.uniform(lo - 0.01, hi + 0.01, size=(60, 3))
-    winding = _compiled_geometry().winding
     inside = 0
     for q in pts:
         a, b, c = (v[f[:, k]] - q for k in range(3))
@@ -277,8 +280,8 @@ def _press(organ, template, dt, **kw):
 
 
 def _check_press(label, organ, model, data, geoms, forces, dt, coupling):
-    held = np.flatnonzero(coupling._dir_geom >= 0)
-    ref = reference_force(organ, model, data, geoms, {int(i): coupling._dir[i] for i in held})
+    held = np.flatnonzero(coupling.detector.direction_geom >= 0)
+    ref = reference_force(organ, model, data, geoms, {int(i): coupling.detector.directions[i] for i in held})
     mag = np.linalg.norm(forces, axis=1)
     final = mag[-1]
     err = np.linalg.norm(forces[-1] - ref) / np.linalg.norm(ref)
@@ -410,7 +413,7 @@ def test_1000_N_push_stays_bounded_and_finite():
     zs = []
     for k in range(1000):                     # push ramped to 1000 N over 0.5 s, then held
         push = 1000.0 * min(1.0, k * dt / 0.5)
-        coupling_part = plugin.organs["organ"].coupling._applied
+        coupling_part = plugin.organs["organ"].coupling.wrenches.applied
         data.xfrc_applied[body, 2] = -push + (coupling_part[:, 2].sum() if len(coupling_part) else 0.0)
         plugin.step()
         zs.append(data.qpos[0])

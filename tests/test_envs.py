@@ -20,6 +20,10 @@ from mjbem.envs import ENVIRONMENTS  # noqa: E402
 from mjbem.envs.base import display_available  # noqa: E402
 
 IDS = sorted(ENVIRONMENTS)
+#: Tests that build extra environments (fresh, pickled, copied) or run whole episodes check one
+#: id in the fast loop and the others with the slow tests (``-m slow``).
+FAST_ID = "mjbem/Palpation-v0"
+ONE_FAST = [pytest.param(i, marks=[] if i == FAST_ID else [pytest.mark.slow]) for i in IDS]
 #: Steps of the determinism and random-action checks.
 N_STEPS = 25
 RANDOM_STEPS = 60
@@ -112,7 +116,7 @@ def test_make_and_spaces(env_id):
     env.close()
 
 
-@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("env_id", ONE_FAST)
 def test_same_seed_same_episode(envs, env_id):
     """Same seed, same actions: identical observations, rewards and infos, bit for bit, also
     after an episode with another seed and in a second, fresh environment."""
@@ -169,7 +173,7 @@ def test_reset_restores_exactly(envs, env_id):
         assert not np.any(env.data.sensor(s).data)
 
 
-@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("env_id", ONE_FAST)
 def test_pickle_and_deepcopy(envs, env_id):
     """A pickled environment comes back as a fresh one with the same random stream."""
     env = envs[env_id]
@@ -201,6 +205,7 @@ def test_random_actions_without_mujoco_warnings(envs, env_id):
             env.reset()
 
 
+@pytest.mark.slow  # three worker processes, each loading the scene
 def test_vector_env_workers():
     """gymnasium.make in AsyncVectorEnv worker processes (what RL libraries do)."""
     vec = gym.vector.AsyncVectorEnv([lambda: gym.make("mjbem/Palpation-v0")] * 2)
@@ -236,9 +241,27 @@ def test_image_and_surface_observations():
     assert names["surface_displacement"] == 24
     assert not np.any(obs["state"][-24:])
     press = np.array([0, 0, -1], np.float32)
-    for _ in range(60):
-        obs, *_ = env.step(press)
-    assert np.abs(obs["state"][-24:]).max() >= 0 and obs["pixels"].std() > 0
+    for _ in range(150):  # 0.4 mm per step at full action; the tip meets the liver after ~65 steps
+        obs, _, term, _, info = env.step(press)
+        if info["force"] > 0.5 or term:
+            break
+    # The particles follow the BEM targets through the spring layer (time constant of some
+    # tenths of a second): hold the probe still for 10 control steps (0.2 s) before reading them.
+    for _ in range(10):
+        obs, _, _, _, info = env.step(np.zeros(3, np.float32))
+    # The observed block is the organ's own displacement of those particles (float32 of it) ...
+    np.testing.assert_allclose(obs["state"][-24:], env.surface_displacements().ravel(),
+                               rtol=1e-6, atol=1e-9)
+    # ... and the press moved them: the BEM compliance is dense, so every free particle moves
+    # under the probe's force. Kelvin's point-force solution gives |u| ~ F (1 + nu)(3 - 4 nu) /
+    # (8 pi E (1 - nu) r); at 0.5 N, E = 110 kPa (the top of the task's range) and r = 10 cm (the
+    # nearest of 8 particles spread over the liver is closer) that is ~5e-6 m, of which the
+    # particles have covered a good part after 0.2 s: 1e-6 m is a floor an unmoved (or
+    # unobserved) surface cannot reach.
+    assert info["force"] > 0.5, info["force"]
+    assert np.abs(obs["state"][-24:]).max() > 1e-6, obs["state"][-24:]
+    # The camera sees the scene (a blank frame has zero spread).
+    assert obs["pixels"].std() > 5
     env.close()
 
 
@@ -280,7 +303,7 @@ POLICY_SEEDS = {"mjbem/Palpation-v0": ((0, 1), 2), "mjbem/TraceForce-v0": ((0, 1
                 "mjbem/Retraction-v0": ((1, 2, 3, 4, 5, 0), 3)}
 
 
-@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("env_id", ONE_FAST)
 def test_scripted_policy_solves_the_task(env_id):
     from mjbem.envs.policies import scripted_policy
 

@@ -74,7 +74,14 @@ def test_teleop_headless(monkeypatch):
     module = run_example("teleop.py", monkeypatch=monkeypatch)
     result = module["main"](["--quick"])
     forces = result["forces"]
-    assert forces.shape == (120, 3) and np.abs(forces).max() > 0, "no force fed back"
+    assert forces.shape == (120, 3)
+    # The scripted device presses 0.3 mm past the contact point. A punch of contact radius a
+    # has stiffness 2 a E / (1 - nu^2); with a between the 2.5 mm tip and 3 cm (see
+    # test_main_episode) and the task's E in 100-110 kPa, nu in 0.46-0.5, the force fed back
+    # lies between 0.3 mm * 2 * 2.5 mm * 100 kPa = 0.15 N and 0.3 mm * 2 * 3 cm * 110 kPa / 0.75
+    # = 2.6 N: no force, or one from a wrong depth or modulus scale, falls outside.
+    peak = np.linalg.norm(forces, axis=1).max()
+    assert 0.15 < peak < 2.6, peak
 
 
 def test_teleop_device_interface():
@@ -118,6 +125,7 @@ def test_train_policy(tmp_path, monkeypatch):
     assert (tmp_path / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow  # the README's main job: a whole press-and-grasp episode on the 1200-vertex liver
 def test_main_episode(tmp_path, capsys):
     """The README's main job: the scripted press-and-grasp episode on the liver scene, its force
     trace, and its video where GL exists."""
@@ -142,10 +150,23 @@ def test_main_episode(tmp_path, capsys):
     assert grasper[phases == "lift"].max() > 0.1 and grasper[-1] < 1e-6
     lines = (tmp_path / "trace.csv").read_text().splitlines()
     assert len(lines) == len(phases) + 1 and lines[0].startswith("time_s,probe_fx_N")
-    assert result["video"] is None or result["video"].stat().st_size > 10_000
-    assert PRESS_DEPTH > 0
+    # The held force is that of a PRESS_DEPTH indentation of the liver (its organ.json: E =
+    # 100 kPa, nu = 0.48): a punch of contact radius a has stiffness 2 a E / (1 - nu^2). The
+    # contact is no narrower than the 2.5 mm probe tip and (the pressure mask spreads the load
+    # over a few mm) no wider than 3 cm, so the stiffness lies between ~650 and ~7800 N/m. A
+    # depth or modulus off by a factor of ten, or a press that stops short, falls outside.
+    import json
+
+    from mjbem.models import MODELS_DIR
+
+    material = json.loads((MODELS_DIR / "liver" / "organ.json").read_text())["material"]
+    e_star = material["young_modulus"] / (1 - material["poisson_ratio"] ** 2)
+    stiffness = hold.mean() / PRESS_DEPTH
+    assert 2 * 0.0025 * e_star < stiffness < 2 * 0.03 * e_star, (stiffness, e_star)
+    _check_video(result["video"])
 
 
+@pytest.mark.slow  # a whole 200-step episode, rendered to video where GL exists
 def test_env_episode(tmp_path, capsys):
     """``python -m mjbem --env ID``: one scripted palpation episode, its video where GL exists."""
     pytest.importorskip("gymnasium")
@@ -155,4 +176,16 @@ def test_env_episode(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "per-step timings" in out and "force" in out
     assert result["success"] and result["steps"] == 200
-    assert result["video"] is None or result["video"].stat().st_size > 10_000
+    _check_video(result["video"])
+
+
+def _check_video(video):
+    """Where a GL backend works an episode writes its video (an mp4 of some size); where none
+    does it writes none (and says why)."""
+    from mjbem.envs.video import gl_available
+
+    ok, why = gl_available()
+    if ok:
+        assert video is not None and video.stat().st_size > 10_000, (video, why)
+    else:
+        assert video is None, (video, why)

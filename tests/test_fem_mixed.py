@@ -37,7 +37,7 @@ def _sphere_mesh(base):
     problem = fr.ClampPatchProblem("sphere")
     mesh, mesh1 = fr._tet_mesh(problem, 0, base_frequency=base)
     x_hold = problem.x_clamp
-    return mesh, mesh1, (lambda x: x[:, 0] <= x_hold), fr._mean_edge(*problem.surface(base))
+    return mesh, mesh1, (lambda x: x[:, 0] <= x_hold), fr.mean_edge(*problem.surface(base))
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +88,9 @@ def test_linear_field_with_constant_pressure_is_exact(meshes, nu):
         np.testing.assert_allclose(sol.meta["pressure_range"], pressure, rtol=1e-6)
 
 
-@pytest.mark.parametrize("nu, max_error", [(0.3, 6e-4), (0.49, 8e-4), (0.5, 8e-4)])
+@pytest.mark.parametrize("nu, max_error", [pytest.param(0.3, 6e-4, marks=pytest.mark.slow),
+                                            pytest.param(0.49, 8e-4, marks=pytest.mark.slow),
+                                            (0.5, 8e-4)])  # the fast loop keeps the incompressible limit
 def test_kelvin_solution_converges_uniformly_in_nu(meshes, nu, max_error):
     exact_u, exact_t = _kelvin(nu)
     errors, sizes = [], []

@@ -17,8 +17,9 @@ Tolerances, and why:
   vertex-held mesh (``conforming=False``) it is 12.5 % (12.2 %): there the held region's edge
   lies up to half an edge from the true boundary, and the kidney's posterior rule (normal within
   26 degrees of -z on a nearly flat surface) is very sensitive to the coarse normals. Asserted:
-  below 9 % (the level-1 reference itself is ~6 % from level 2 on the kidney; the margin covers
-  that and platform round-off in the remesher).
+  below the goal's 5 % at 1200 vertices carried to 800 at first order, plus the quick
+  reference's own uncertainty (the change between its levels 0 and 1, computed in the test);
+  and at least 1.3x closer than the plain mesh.
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ def _refined_resultant(problem, vertices, faces):
     return total
 
 
+@pytest.mark.slow  # a 4x refined quadrature of the fine surface and the conforming coarse mesh: ~30 s
 def test_nodal_forces_integrate_the_traction(kidney):
     v, f = kidney.fine_surface()
     none = np.zeros(len(v), dtype=bool)
@@ -93,6 +95,7 @@ def test_nodal_forces_integrate_the_traction(kidney):
     assert np.all(held_forces[fixed] == 0) and np.any(held_forces[~fixed] != 0)
 
 
+@pytest.mark.slow  # the organ FEM at two levels and 800-vertex BEM builds: ~1-3 min on two shared cores
 def test_quick_reference_is_finite_and_converging(kidney, quick_solutions):
     cv, cf, fixed = kidney.coarse_surface()
     u0, u1 = (quick_solutions[k].displacement(cv) for k in (0, 1))
@@ -106,6 +109,7 @@ def test_quick_reference_is_finite_and_converging(kidney, quick_solutions):
     assert np.linalg.norm(u1[fixed]) < 0.1 * np.linalg.norm(u1[~fixed])
 
 
+@pytest.mark.slow  # the organ FEM at two levels and 800-vertex BEM builds: ~1-3 min on two shared cores
 def test_reference_displacement_scales_and_caches(kidney, quick_solutions):
     cv, _, _ = kidney.coarse_surface()
     u1 = fo.reference_displacement(kidney, 0.3, cv, level=1)  # from the private cache
@@ -122,6 +126,7 @@ def test_reference_displacement_scales_and_caches(kidney, quick_solutions):
         fo.reference_displacement(kidney, 0.3, cv[:, :2], level=0)
 
 
+@pytest.mark.slow  # the organ FEM at two levels and 800-vertex BEM builds: ~1-3 min on two shared cores
 def test_bem_on_the_kidney_against_the_quick_reference(kidney, quick_solutions):
     from mjbem.bem.operator import Compliance
 
@@ -129,8 +134,20 @@ def test_bem_on_the_kidney_against_the_quick_reference(kidney, quick_solutions):
     forces = kidney.nodal_forces(v, f, fixed)
     u = Compliance.build(v, f, fixed, 1.0, 0.3).displacement(forces)
     error = relative_l2(u, quick_solutions[1].displacement(v), ~fixed)
-    assert error < 0.09, error  # measured 0.070; see the module docstring
-    # The plain vertex-held mesh of the same size is much further off (measured 0.125).
+    # The bound, from the goal and the reference's own uncertainty: the BEM is asked for 5 % at
+    # 1200 vertices; at first order in the edge (h ~ n^-1/2) that is 5 % sqrt(1200 / 800) at
+    # 800. The level-1 reference is itself off the converged one by about the change between
+    # its two levels (module docstring: on the kidney level 1 is as far from level 2 as from
+    # level 0), computed here. Triangle inequality: the sum.
+    cv, _, cfixed = kidney.coarse_surface()
+    u0, u1 = (quick_solutions[k].displacement(cv) for k in (0, 1))
+    reference_change = relative_l2(u0, u1, ~cfixed)
+    bound = 0.05 * np.sqrt(1200 / 800) + reference_change
+    assert error < bound, (error, reference_change)
+    # The conforming mesh is what makes that possible: the plain vertex-held mesh of the same
+    # size puts the held region's edge up to half an edge off the true boundary, and is much
+    # further off. 1.3x: a clear margin over the noise of one remeshing, well below the gap
+    # the module docstring reports.
     pv, pf, pfixed = kidney.coarse_surface(800, conforming=False)
     pu = Compliance.build(pv, pf, pfixed, 1.0, 0.3).displacement(kidney.nodal_forces(pv, pf, pfixed))
     assert relative_l2(pu, quick_solutions[1].displacement(pv), ~pfixed) > 1.3 * error

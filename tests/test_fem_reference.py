@@ -118,7 +118,7 @@ def test_graded_surface_conforms_to_the_clamp(shape):
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
     # No edge crosses the clamp plane: the held region is a union of whole triangles.
     g = fr._clamp_side(problem, vertices)
-    edges, _ = fr._edges_of(faces)
+    edges, _ = fr.edges_of(faces)
     assert not np.any(g[edges[:, 0]] * g[edges[:, 1]] < 0)
     on_curve = g == 0
     assert on_curve.sum() > 20 and not np.any(on_curve[faces].all(axis=1))
@@ -138,7 +138,7 @@ def test_conforming_bem_surface(shape):
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
     held = problem.clamped(vertices)
-    edges, _ = fr._edges_of(faces)
+    edges, _ = fr.edges_of(faces)
     g = fr._clamp_side(problem, vertices)
     assert not np.any(g[edges[:, 0]] * g[edges[:, 1]] < 0)
     on_curve = g == 0
@@ -210,7 +210,7 @@ def test_kelvin_solution_converges(bases, min_order, max_error):
                                   u_held=exact_u, traction=exact_t)
         exact = exact_u(sol.facet_points.reshape(-1, 3)).reshape(sol.facet_u.shape)
         errors.append(np.linalg.norm(sol.facet_u - exact) / np.linalg.norm(exact))
-        sizes.append(fr._mean_edge(*problem.surface(base)))
+        sizes.append(fr.mean_edge(*problem.surface(base)))
     order = np.polyfit(np.log(sizes), np.log(errors), 1)[0]
     assert order > min_order, (errors, order)
     assert errors[-1] < max_error, errors
@@ -308,8 +308,17 @@ def test_graded_bem_surface(shape):
     problem = fr.ClampPatchProblem(shape)
     vertices, faces = problem.surface(5, graded=True)
     if shape == "organ":
-        assert len(vertices) == 573  # deterministic meshing; 252 before grading
-        assert problem.graded_frequency(812) == 6 and problem.graded_frequency(1212) == 8
+        # Grading refines a band along the clamp curve down to BEM_CLAMP_EDGE_RATIO of the base
+        # edge: more vertices than the base mesh, and far fewer than refining the whole surface
+        # to that edge (~ base / ratio^2); a grading that spread over the surface would pass 40 %
+        # of that.
+        base = len(problem.surface(5)[0])
+        assert base < len(vertices) < 0.4 * base / fr.BEM_CLAMP_EDGE_RATIO**2, (base, len(vertices))
+        # graded_frequency picks the base frequency whose graded mesh is nearest the count.
+        for target in (812, 1212):
+            f = problem.graded_frequency(target)
+            gaps = {g: abs(len(problem.surface(g, graded=True)[0]) - target) for g in (f - 1, f, f + 1)}
+            assert gaps[f] == min(gaps.values()), (target, gaps)
     else:
         np.testing.assert_allclose(np.linalg.norm(vertices, axis=1), 0.05, rtol=1e-12)
     with pytest.raises(ValueError, match="at least 12"):
@@ -318,7 +327,7 @@ def test_graded_bem_surface(shape):
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
     # Conforming: the held region is a union of whole triangles ending on the clamp curve.
     g = fr._clamp_side(problem, vertices)
-    edges, _ = fr._edges_of(faces)
+    edges, _ = fr.edges_of(faces)
     assert not np.any(g[edges[:, 0]] * g[edges[:, 1]] < 0)
     assert (g == 0).sum() > 20 and np.all(problem.clamped(vertices)[g == 0])
     # Graded: edges at the clamp curve are about BEM_CLAMP_EDGE_RATIO of the base mesh's.
@@ -329,6 +338,7 @@ def test_graded_bem_surface(shape):
     assert 0.5 * fr.BEM_CLAMP_EDGE_RATIO < ratio < 1.5 * fr.BEM_CLAMP_EDGE_RATIO
 
 
+@pytest.mark.slow  # the graded FEM reference (~13k tetrahedra) and two ~550-vertex BEM solves
 def test_graded_bem_matches_fem(graded_reference):
     # The graded, clamp-conforming BEM mesh solves the FEM's continuum problem and resolves the
     # clamp-edge singularity. Against the default reference (refinement 5) it measured 2.9 %

@@ -1,4 +1,7 @@
-"""MuJoCo's own tetrahedral flex on the organ benchmark (mjbem.bench.flex).
+"""MuJoCo's own tetrahedral flex on the organ benchmark (mjbem.reference.flex).
+
+The benchmark's tables built on it (``mjbem.bench.flex``: its rows in section 1 of the report,
+its hard-case runs in section 4) are checked through the quick report, in tests/test_report.py.
 
 One small liver mesh (100 surface vertices) keeps these fast. The flex under the discrete
 integrator is a linear-tetrahedron (Saint Venant-Kirchhoff) FEM relaxed in time; its steady
@@ -12,7 +15,7 @@ import pytest
 pytest.importorskip("mujoco")
 pytest.importorskip("tetgen")
 
-from mjbem.bench import flex  # noqa: E402
+from mjbem.reference import flex  # noqa: E402
 from mjbem.reference.organ_patch import OrganPatchProblem  # noqa: E402
 
 N = 100
@@ -43,7 +46,10 @@ def test_compiles_and_reaches_a_finite_steady_state(problem, result):
     u = result["displacement"]
     assert u.shape == (flex.flex_mesh(problem, N).n_surface, 3)
     assert np.all(np.isfinite(u))
-    assert result["step_s"] > 0 and result["steps"] > 0 and result["nv"] > 0
+    assert result["step_s"] > 0 and result["steps"] > 0
+    # MuJoCo's dofs are the flex nodes' positions, less the held surface nodes pinned to the world.
+    mesh = flex.flex_mesh(problem, N)
+    assert result["nv"] == 3 * (len(mesh.nodes) - int(mesh.held.sum())), (result["nv"], len(mesh.nodes))
 
 
 def test_held_vertices_do_not_move(problem, result):
@@ -97,24 +103,3 @@ def test_explicit_euler_has_a_stability_limit(problem):
     bound = 2.0 / lin.omega_max
     # bisection ratio 1.5 in quick mode, and omega_max is an estimate: a factor 3 either way
     assert bound / 3 < h < 3 * bound
-
-
-def test_rows_quick_are_finite():
-    rows = flex.flex_rows(quick=True, poisson_ratios=(0.45,))
-    assert rows
-    for r in rows:
-        assert r["method"] == "mujoco flex"
-        for key in ("error", "step_s", "precompute_s", "memory_mb"):
-            assert np.isfinite(r[key]) and r[key] > 0, (key, r)
-
-
-def test_hard_cases_quick_shape():
-    rows = flex.flex_hard_cases(quick=True)
-    keys = {"case", "solver", "timestep", "young_modulus", "poisson_ratio", "integrator", "stable",
-            "displacement_error", "nan_count", "note"}
-    assert rows and all(keys <= set(r) for r in rows)
-    assert all(r["case"] == "press" and r["solver"] == "mujoco flex" for r in rows)
-    rejected = [r for r in rows if r["integrator"] in ("implicit", "implicitfast") or r["poisson_ratio"] >= 0.5]
-    assert rejected and all(not r["stable"] and "rejected" in r["note"] for r in rejected)
-    ran = [r for r in rows if r["bounded"]]
-    assert ran and all(np.isfinite(r["displacement_error"]) for r in ran)

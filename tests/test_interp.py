@@ -11,7 +11,8 @@ from mjbem.surfaces.interp import (
     spiky_kernel,
 )
 from mjbem.surfaces.shapes import organ_like
-from mjbem.surfaces.build import _vertex_normals, sample_particles
+from mjbem.surfaces.particles import sample_particles
+from mjbem.surfaces.quality import vertex_normals as _vertex_normals
 
 #: Round-off allowance for maps that are exact in exact arithmetic (relative to the field size).
 EXACT = 1e-12

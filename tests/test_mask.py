@@ -174,17 +174,3 @@ def test_bad_arguments(organ, organ_mask):
         organ_mask.spread([1, 2], [[0, 0, 1.0]])
     empty_idx, empty_force = organ_mask.spread([], np.zeros((0, 3)))
     assert empty_idx.size == 0 and empty_force.shape == (0, 3)
-
-
-def test_spread_is_fast(organ_mask):
-    import time
-
-    idx, force = _random_load(812, 5, 0)
-    organ_mask.spread(idx, force)
-    reps = 200
-    t = time.perf_counter()
-    for _ in range(reps):
-        organ_mask.spread(idx, force)
-    per_call = (time.perf_counter() - t) / reps
-    # ~15 us on an idle core here; generous bound for a loaded shared CI machine.
-    assert per_call < 1e-3

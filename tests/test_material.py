@@ -78,17 +78,17 @@ def test_fields_are_plain_floats():
 @pytest.mark.parametrize(
     "field, value, message",
     [
-        ("young_modulus", 0.0, "young_modulus must be > 0 Pa, got 0.0"),
-        ("young_modulus", -5.0, "young_modulus must be > 0 Pa, got -5.0"),
-        ("young_modulus", math.inf, "young_modulus must be finite, got inf"),
-        ("poisson_ratio", 0.5000001, r"poisson_ratio must lie in \(-1, 0.5\], got 0.5000001"),
-        ("poisson_ratio", -1.0, r"poisson_ratio must lie in \(-1, 0.5\], got -1.0"),
-        ("poisson_ratio", math.nan, "poisson_ratio must be finite, got nan"),
-        ("density", 0.0, "density must be > 0 kg/m\\^3, got 0.0"),
-        ("stiffness", 0.0, r"stiffness must be > 0 \(1/s\^2, per unit particle mass\), got 0.0"),
-        ("damping", -0.1, r"damping must be >= 0 \(1/s, per unit particle mass\), got -0.1"),
-        ("damping", "soft", "damping must be a real number, got 'soft'"),
-        ("density", None, "density must be a real number, got None"),
+        ("young_modulus", 0.0, r"young_modulus must be finite and > 0 \(Pa\); got 0.0"),
+        ("young_modulus", -5.0, r"young_modulus must be finite and > 0 \(Pa\); got -5.0"),
+        ("young_modulus", math.inf, r"young_modulus must be finite and > 0 \(Pa\); got inf"),
+        ("poisson_ratio", 0.5000001, r"poisson_ratio must be in \(-1, 0.5\] .*; got 0.5000001"),
+        ("poisson_ratio", -1.0, r"poisson_ratio must be in \(-1, 0.5\] .*; got -1.0"),
+        ("poisson_ratio", math.nan, r"poisson_ratio must be in \(-1, 0.5\] .*; got nan"),
+        ("density", 0.0, r"density must be finite and > 0 \(kg/m\^3\); got 0.0"),
+        ("stiffness", 0.0, r"stiffness must be finite and > 0 \(1/s\^2, per unit particle mass\); got 0.0"),
+        ("damping", -0.1, r"damping must be finite and >= 0 \(1/s, per unit particle mass\); got -0.1"),
+        ("damping", "soft", r"damping must be a real number .*; got 'soft'"),
+        ("density", None, r"density must be a real number .*; got None"),
     ],
 )
 def test_validation(field, value, message):
@@ -108,5 +108,5 @@ def test_replace_validates():
 
 
 def test_from_paper_rejects_a_bad_time_unit():
-    with pytest.raises(ValueError, match="time_unit must be > 0 s"):
+    with pytest.raises(ValueError, match=r"time_unit must be finite and > 0 \(s\)"):
         Material.from_paper(100, 0.48, 1.05, 0.4, 0.6, time_unit=0.0)

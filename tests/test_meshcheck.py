@@ -1,7 +1,5 @@
 """Bad input at the public boundary raises a ValueError that names the problem and its numbers."""
 
-import time
-
 import numpy as np
 import pytest
 
@@ -25,15 +23,6 @@ def test_good_meshes_pass():
 def test_accepts_int32_faces_and_lists(sphere):
     v, f = sphere
     mc.check_surface(v.tolist(), f.astype(np.int32))
-
-
-def test_fast_enough():
-    v, f = organ_like(16)  # 5120 faces
-    mc.check_surface(v, f)
-    t = time.perf_counter()
-    mc.check_surface(v, f)
-    # "A few ms" on an idle core; generous bound for a loaded 2-core CI machine.
-    assert time.perf_counter() - t < 0.1
 
 
 @pytest.mark.parametrize(

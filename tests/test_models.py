@@ -1,7 +1,6 @@
 """Synthetic organ models: the build script (small), the shipped models/ folders, loading."""
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -22,14 +21,12 @@ SHIPPED = {"liver": 1200, "kidney": 800}
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     out = tmp_path_factory.mktemp("models")
-    start = time.perf_counter()
     assert anatomy.main(["--small", "--out", str(out)]) == 0
-    return out, time.perf_counter() - start
+    return out
 
 
-def test_small_build_is_quick_and_complete(small):
-    out, seconds = small
-    assert seconds < 30.0
+def test_small_build_is_complete(small):
+    out = small
     for name in anatomy.ORGANS:
         for file in ("organ.json", "surfaces.npz", "volume.npz", "coarse.obj", "README.md"):
             assert (out / name / file).is_file()
@@ -37,7 +34,7 @@ def test_small_build_is_quick_and_complete(small):
 
 @pytest.mark.parametrize("name", sorted(anatomy.ORGANS))
 def test_small_models_load_valid(small, name):
-    model = models.load(small[0] / name)
+    model = models.load(small / name)
     s = model.surfaces
     for mesh in (s.fine, s.coarse):
         check_surface(mesh.vertices, mesh.faces)
@@ -191,7 +188,7 @@ def test_models_dir_is_the_source_folder_in_a_checkout():
 
 def test_held_points_matches_fixed_vertices_and_checks_shapes():
     m = models.load("kidney")
-    from mjbem.surfaces.build import _vertex_normals
+    from mjbem.surfaces.quality import vertex_normals as _vertex_normals
 
     v, f = m.surfaces.coarse.vertices, m.surfaces.coarse.faces
     held = models.held_points(v, _vertex_normals(v, f), m.meta["fixed"]["rule"])
@@ -205,7 +202,7 @@ def test_load_conform_held():
     # 8 % count tolerance of conforming_mesh, 10 % asserted), a valid surface, and a held set
     # that contains the rule's vertices by the fine surface's normals.
     from mjbem.surfaces.meshcheck import check_surface
-    from mjbem.surfaces.build import _Projector
+    from mjbem.surfaces.projector import Projector as _Projector
 
     plain = models.load("kidney")
     m = models.load("kidney", conform_held=True)

@@ -502,7 +502,7 @@ def test_on_surfaces_from_mesh():
 
 def test_from_model(tmp_path):
     pytest.importorskip("skimage")
-    from mjbem.organ.loader import build
+    from mjbem.organ.anatomy import build
 
     build("kidney", tmp_path / "kidney", small=True)
     organ = Organ.from_model(tmp_path / "kidney", cache=False)

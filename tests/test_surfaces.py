@@ -10,6 +10,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from mjbem.surfaces import build as S
+from mjbem.surfaces import volume as V
 from mjbem.surfaces.meshcheck import check_surface, signed_volume
 from mjbem.surfaces.shapes import organ_like
 
@@ -214,8 +215,8 @@ def test_remesh_reaches_the_count_with_good_angles():
 
 
 def test_taubin_smoothing_keeps_the_volume(bean):
-    solid = S._largest_component_filled(bean)
-    v, f = S._marching_cubes(solid, np.asarray(SPACING), np.zeros(3))
+    solid = V.largest_component_filled(bean)
+    v, f = V.marching_cubes(solid, np.asarray(SPACING), np.zeros(3))
     smooth = S.taubin_smooth(v, f)
     # Taubin's lambda/mu pairs neither shrink (plain Laplacian) nor noticeably inflate: 0.3 % here.
     assert signed_volume(smooth, f) == pytest.approx(signed_volume(v, f), rel=1e-2)

@@ -37,6 +37,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from mjbem import checks
+from mjbem.constants import DEFAULT_MASK_SCALE
 from mjbem.surfaces.meshcheck import as_points
 
 __all__ = ["PressureMask", "vertex_adjacency", "SUPPORT_WIDTHS", "DEFAULT_SCALE"]
@@ -44,8 +46,9 @@ __all__ = ["PressureMask", "vertex_adjacency", "SUPPORT_WIDTHS", "DEFAULT_SCALE"
 #: The support radius of a neighbourhood spans this many Gaussian widths.
 SUPPORT_WIDTHS = 2.0
 
-#: Mask scale used when none of ``depth``, ``radius``, ``scale`` is given (paper: 0.01-0.05).
-DEFAULT_SCALE = 0.02
+#: Mask scale used when none of ``depth``, ``radius``, ``scale`` is given (paper: 0.01-0.05):
+#: :data:`mjbem.constants.DEFAULT_MASK_SCALE`.
+DEFAULT_SCALE = DEFAULT_MASK_SCALE
 
 
 def vertex_adjacency(faces, n: int) -> sp.csr_matrix:
@@ -215,16 +218,13 @@ class PressureMask:
                 raise ValueError(f"depth must be an integer >= 0 (edge rings); got {depth!r}")
             max_ring = int(depth)
         elif radius is not None:
-            radius_m = float(radius)
-            if not np.isfinite(radius_m) or radius_m <= 0:
-                raise ValueError(f"radius must be finite and > 0 (m); got {radius!r}")
+            radius_m = checks.positive("radius", radius, "m")
         else:
             scale = float(scale)
             if not (0.0 < scale <= 1.0):
                 raise ValueError(f"scale (neighbours / total vertices) must be in (0, 1]; got {scale!r}")
             target = max(1, int(round(scale * n)))
         self.n = n
-        self.mode = given[0] if given else "scale"
         self.exclude = _exclude_mask(exclude, n)
         self.adjacency = vertex_adjacency(faces, n)
         eligible = ~self.exclude

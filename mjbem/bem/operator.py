@@ -51,6 +51,8 @@ from mjbem.bem import integrals
 
 from mjbem.bem import quadrature
 from mjbem.bem.kelvin import shear_modulus
+from mjbem.checks import check_material
+from mjbem.constants import TINY
 
 __all__ = ["solve_mixed", "Compliance", "assemble", "METHOD_VERSION"]
 
@@ -251,7 +253,7 @@ def _point_triangle_distance(p, tri):
 def _add_near(surface, corner_node, nu, near, H, G):
     """Near pairs by uniform subdivision, grouped by level."""
     point, face, distance = near
-    ratio = surface.diameters[face] / np.maximum(distance, 1e-300)
+    ratio = surface.diameters[face] / np.maximum(distance, TINY)
     level = np.clip(np.ceil(np.log2(SUBDIVISION_TARGET * ratio / NEAR_DISTANCE)), 1, MAX_LEVEL)
     for L in np.unique(level).astype(int):
         sel = level == L
@@ -305,7 +307,7 @@ def _rigid_body_diagonal(H):
 
 
 def _validated(vertices, faces, fixed, young_modulus, poisson_ratio):
-    from mjbem.surfaces.meshcheck import check_fixed, check_material, check_surface
+    from mjbem.surfaces.meshcheck import check_fixed, check_surface
 
     vertices, faces = check_surface(vertices, faces)
     young_modulus, poisson_ratio = check_material(young_modulus, poisson_ratio)
@@ -479,8 +481,6 @@ class Compliance:
 
     def with_young_modulus(self, young_modulus: float) -> "Compliance":
         """The same operator for another Young's modulus (shares memory; no recomputation)."""
-        from mjbem.surfaces.meshcheck import check_material
-
         E, _ = check_material(young_modulus, self.poisson_ratio)
         other = Compliance(self.vertices, self.faces, self.fixed, self._unit, E, self.poisson_ratio)
         other.cache_key = self.cache_key

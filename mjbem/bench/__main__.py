@@ -15,10 +15,15 @@ BENCHMARKS = {
     "flex": "mjbem.bench.flex",
     "hardcases": "mjbem.bench.hardcases",
     "report": "mjbem.bench.report",
+    "costs": "mjbem.bench.costs",
+    "latency": "mjbem.bench.latency",
 }
 
 
 def main(argv=None) -> int:
+    from mjbem.gl import select_backend
+
+    select_backend()        # an offscreen GL backend (EGL, OSMesa) before any import of MuJoCo
     parser = argparse.ArgumentParser(prog="python -m mjbem.bench", description=__doc__)
     sub = parser.add_subparsers(dest="name", required=True)
     modules = {}

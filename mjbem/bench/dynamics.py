@@ -12,10 +12,10 @@ import os
 import numpy as np
 
 from mjbem.bench import median_time
+from mjbem.constants import DEFAULT_MASK_SCALE
 
 #: The paper's overall time per step for its ~1200-vertex model (Table 2), ms.
 PAPER_OVERALL_MS = 4.17
-MASK_SCALE = 0.02
 DT = 1e-3  # s
 
 
@@ -62,7 +62,7 @@ def main(args) -> int:
     from mjbem.organ.organ import Organ
 
     model, repeats = ("kidney", 200) if args.quick else (args.model, args.repeats)
-    organ = Organ.from_model(model, particle_density=args.particle_density, mask_scale=MASK_SCALE)
+    organ = Organ.from_model(model, particle_density=args.particle_density, mask_scale=DEFAULT_MASK_SCALE)
     step, picks, force, state = random_contact_step(organ, repeats, DT)
 
     # Parts of the step, each on its own, cycling through the same random contact points (so
@@ -97,7 +97,7 @@ def main(args) -> int:
 
     n_render = len(organ.surfaces.fine.vertices)
     print(f"organ dynamics, {model}: {organ.n_vertices} coarse vertices, {organ.n_particles} particles, "
-          f"{n_render} render vertices; mask scale {MASK_SCALE}, dt {DT} s")
+          f"{n_render} render vertices; mask scale {DEFAULT_MASK_SCALE}, dt {DT} s")
     print(f"  one dynamics step, new contact force each step: {total * 1e6:7.1f} us "
           f"(the paper's overall step: {PAPER_OVERALL_MS} ms)")
     print(f"    BEM product, mask folded in (3 contact vertices' rows)  {product * 1e6:7.1f} us")

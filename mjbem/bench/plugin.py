@@ -86,19 +86,24 @@ def _press_motion(plugin, data):
 
 
 def _surface_below(plugin, point):
-    """Height (m, world) of the liver's rest surface straight below ``point`` (its coarse mesh,
-    first hit of a vertical ray)."""
-    import trimesh
-
+    """Height (m, world) of the liver's rest surface straight below ``point``: the highest point
+    under it of the coarse triangles whose vertical projection contains it (a vertical ray's
+    first hit; plain NumPy, no spatial index: trimesh's ray intersector needs ``rtree``)."""
     h = plugin.organs["liver"]
     coarse = h.organ.surfaces.coarse
-    mesh = trimesh.Trimesh(h.coupling.to_world(np.asarray(coarse.vertices)), np.asarray(coarse.faces),
-                           process=False)
-    hits, _, _ = trimesh.ray.ray_triangle.RayMeshIntersector(mesh).intersects_location(
-        [point], [[0.0, 0.0, -1.0]])
-    if not len(hits):
+    tri = h.coupling.to_world(np.asarray(coarse.vertices))[np.asarray(coarse.faces)]  # (F, 3, 3)
+    a, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    q = np.asarray(point, dtype=float)[:2] - a[:, :2]
+    den = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
+    ok = np.abs(den) > 0                                   # triangles seen edge-on from above: none
+    den = np.where(ok, den, 1.0)
+    u = (q[:, 0] * e2[:, 1] - e2[:, 0] * q[:, 1]) / den
+    v = (e1[:, 0] * q[:, 1] - q[:, 0] * e1[:, 1]) / den
+    z = a[:, 2] + u * e1[:, 2] + v * e2[:, 2]
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (z <= point[2])
+    if not hit.any():
         raise ValueError(f"no organ surface below {point}")
-    return float(hits[:, 2].max())
+    return float(z[hit].max())
 
 
 def _organ_without_render(organ):

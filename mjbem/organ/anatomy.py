@@ -24,17 +24,17 @@ a geometric rule, sizes, quality), ``surfaces.npz`` (fine and coarse meshes), ``
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import trimesh
 
+from mjbem.organ.folder import quality_dict as _quality_dict
+from mjbem.organ.folder import sizes_table, write_model_folder
 from mjbem.organ.loader import FORMAT_VERSION, MODELS_DIR
+from mjbem.organ.material import PRESETS
 from mjbem.surfaces import build as _surfaces
 from mjbem.surfaces.held import fixed_vertices
 
@@ -166,6 +166,13 @@ class OrganSpec:
     summary: str
 
 
+def _material(preset: str) -> dict:
+    """An organ's material entry in ``organ.json``: the preset's elastic constants and density
+    (:data:`mjbem.organ.material.PRESETS`) and its name."""
+    values = PRESETS[preset]
+    return {key: values[key] for key in ("young_modulus", "poisson_ratio", "density")} | {"preset": preset}
+
+
 _LIVER = OrganSpec(
     name="liver",
     field=liver_field,
@@ -175,7 +182,7 @@ _LIVER = OrganSpec(
     small_spacing=(5.0e-3, 5.0e-3, 5.0e-3),
     coarse_vertices=1200,
     small_coarse_vertices=300,
-    material={"young_modulus": 100e3, "poisson_ratio": 0.48, "density": 1050.0, "preset": "porcine_liver"},
+    material=_material("porcine_liver"),
     fixed_rule=[
         {"kind": "ball", "centre": [-0.05, 0.035, -0.055], "radius": 0.05,
          "normal": [0.0, 0.6, -0.8], "min_cos": 0.3,
@@ -210,7 +217,7 @@ _KIDNEY = OrganSpec(
     small_spacing=(2.5e-3, 2.5e-3, 2.5e-3),
     coarse_vertices=800,
     small_coarse_vertices=200,
-    material={"young_modulus": 110e3, "poisson_ratio": 0.47, "density": 1050.0, "preset": "porcine_kidney"},
+    material=_material("porcine_kidney"),
     fixed_rule=[
         {"kind": "ball", "centre": [-0.03, 0.0, 0.003], "radius": 0.02,
          "name": "renal hilum (renal artery, vein and ureter)"},
@@ -273,25 +280,6 @@ def synthetic_volume(name: str, spacing=None):
     return mask, np.array(h), np.array([a[0] for a in axes])
 
 
-
-def _save_mesh_npz(path, fine, coarse):
-    np.savez_compressed(
-        path,
-        fine_vertices=np.asarray(fine.vertices, dtype=np.float32),
-        fine_faces=np.asarray(fine.faces, dtype=np.int32),
-        coarse_vertices=np.asarray(coarse.vertices, dtype=np.float64),
-        coarse_faces=np.asarray(coarse.faces, dtype=np.int32),
-    )
-
-
-def _save_volume(path, mask, spacing, origin):
-    np.savez_compressed(path, bits=np.packbits(mask.ravel()), shape=np.array(mask.shape),
-                        spacing=spacing, origin=origin)
-
-def _quality_dict(q: _surfaces.MeshQuality) -> dict:
-    return {k: (round(v, 9) if isinstance(v, float) else v) for k, v in dataclasses.asdict(q).items()}
-
-
 def build(name: str, out_dir, *, small: bool = False, coarse_vertices: int | None = None) -> dict:
     """Build one organ folder from its synthetic volume.
 
@@ -324,9 +312,6 @@ def build(name: str, out_dir, *, small: bool = False, coarse_vertices: int | Non
     cv, cf = np.asarray(surf.coarse.vertices), np.asarray(surf.coarse.faces)
     held = fixed_vertices(cv, cf, spec.fixed_rule)
 
-    _save_mesh_npz(out / "surfaces.npz", surf.fine, surf.coarse)
-    _save_volume(out / "volume.npz", mask, spacing, origin)
-    surf.coarse.export(out / "coarse.obj", include_normals=False)
     volume = surf.fine_quality.volume
     meta = {
         "format": FORMAT_VERSION,
@@ -354,23 +339,13 @@ def build(name: str, out_dir, *, small: bool = False, coarse_vertices: int | Non
         },
         "generator": "python -m mjbem.models" + (" --small" if small else ""),
     }
-    (out / "organ.json").write_text(_json(meta))
-    (out / "README.md").write_text(_readme(spec, meta))
+    write_model_folder(out, meta, surf, mask, spacing, origin, readme=_readme(spec, meta))
     # Timings vary from run to run: returned, not written (the files stay reproducible).
     return {**meta, "timings_s": {"volume": t_volume, "from_volume": t_surfaces, **surf.timings}}
 
 
-def _json(meta: dict) -> str:
-    """Indented JSON with the (long) vertex index list kept on one line."""
-    listed = meta["fixed"]["vertices"]
-    marker = "@@FIXED_VERTICES@@"
-    text = json.dumps({**meta, "fixed": {**meta["fixed"], "vertices": marker}}, indent=1)
-    return text.replace(json.dumps(marker), json.dumps(listed)) + "\n"
-
-
 def _readme(spec: OrganSpec, meta: dict) -> str:
-    fine, coarse = meta["fine"], meta["coarse"]
-    ext = " x ".join(f"{100 * e:.1f}" for e in meta["extent_m"])
+    coarse = meta["coarse"]
     rules = "\n".join(f"- {r['name']}: `{ {k: v for k, v in r.items() if k != 'name'} }`" for r in spec.fixed_rule)
     return f"""# {spec.name} (synthetic)
 
@@ -386,16 +361,7 @@ Built as an implicit function (`mjbem.organ.anatomy.{spec.field.__name__}`) samp
 `mjbem.surfaces.build.from_volume` (largest component, filled, marching cubes, Taubin smoothing,
 isotropic coarse remesh).
 
-| quantity | value |
-|---|---|
-| extent x, y, z (cm) | {ext} |
-| volume (L) | {1000 * meta['volume_m3']:.3f} (voxels: {1000 * meta['voxel_volume_m3']:.3f}) |
-| mass at {meta['material']['density']:g} kg/m^3 (kg) | {meta['mass_kg']:.3f} |
-| fine mesh | {fine['n_vertices']} vertices, {fine['n_faces']} faces |
-| coarse mesh | {coarse['n_vertices']} vertices, {coarse['n_faces']} faces |
-| coarse minimum angle (deg) | {coarse['min_angle_deg']:.1f} |
-| coarse mean edge (mm) | {1000 * coarse['mean_edge']:.2f} |
-| coarse to fine max distance (mm) | {1000 * meta['coarse_max_deviation_m']:.2f} |
+{sizes_table(meta)}
 
 Frame: x patient left, y superior, z anterior (m); origin at the centre of the synthetic grid.
 

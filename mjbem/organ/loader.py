@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
-from mjbem.surfaces import build as _surfaces
+from mjbem.organ.folder import read_volume_npz
+from mjbem.surfaces.build import OrganSurfaces, from_meshes, from_volume
 from mjbem.surfaces.held import fixed_vertices, held_points
 
 __all__ = ["OrganModel", "fixed_vertices", "held_points", "load", "MODELS_DIR", "FORMAT_VERSION"]
@@ -57,16 +57,23 @@ class OrganModel:
     """
 
     name: str
-    surfaces: _surfaces.OrganSurfaces
+    surfaces: OrganSurfaces
     fixed: np.ndarray
     material: dict
     meta: dict
 
-def _read_volume(path):
-    with np.load(path) as data:
-        shape = tuple(int(s) for s in data["shape"])
-        mask = np.unpackbits(data["bits"], count=int(np.prod(shape))).astype(bool).reshape(shape)
-        return mask, data["spacing"].copy(), data["origin"].copy()
+def _held(meta, surf, volume):
+    """The held coarse vertices of rebuilt surfaces: from the stored label's voxels for an
+    organ held by a label (``python -m mjbem.models import --held-label``), else from the rule."""
+    fixed = meta["fixed"]
+    if fixed.get("kind") == "label":
+        from mjbem.organ.importer import held_near_label
+
+        if volume["held"] is None:
+            raise ValueError(f"{meta['name']}: held by label {fixed['label']} but volume.npz has no held_bits")
+        return held_near_label(surf.coarse.vertices, volume["held"], volume["spacing"], volume["origin"],
+                               volume["direction"], fixed["distance_voxels"])
+    return fixed_vertices(surf.coarse.vertices, surf.coarse.faces, fixed["rule"])
 
 def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: float = 1.0,
          seed: int = 0, root=None, conform_held: bool = False) -> OrganModel:
@@ -78,7 +85,8 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
         An organ name (``"liver"``, ``"kidney"``: the folder under ``root``) or a folder.
     coarse_vertices : int, optional
         Another coarse resolution: rebuilt from the stored volume (seconds), with the fixed
-        region recomputed from its rule. Default: the stored coarse mesh.
+        region recomputed from its rule (or, for an organ held by a label, from that label's
+        stored voxels). Default: the stored coarse mesh.
     particle_density : float
         rho of the particle surface (>= 1).
     seed : int
@@ -108,15 +116,19 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
         with np.load(folder / meta["files"]["surfaces"]) as data:
             fv, ff = data["fine_vertices"].astype(np.float64), data["fine_faces"].astype(np.int64)
             cv, cf = data["coarse_vertices"], data["coarse_faces"].astype(np.int64)
-        surf = _surfaces_from_arrays(fv, ff, cv, cf, particle_density, seed)
+        surf = from_meshes(fv, ff, cv, cf, particle_density=particle_density, seed=seed)
         held = np.zeros(cv.shape[0], dtype=bool)
         held[np.asarray(meta["fixed"]["vertices"], dtype=np.int64)] = True
     else:
-        mask, spacing, origin = _read_volume(folder / meta["files"]["volume"])
-        surf = _surfaces.from_volume(mask, spacing, int(coarse_vertices), origin=origin,
-                                     particle_density=particle_density, seed=seed)
-        held = fixed_vertices(surf.coarse.vertices, surf.coarse.faces, meta["fixed"]["rule"])
+        volume = read_volume_npz(folder / meta["files"]["volume"])
+        surf = from_volume(volume["mask"], volume["spacing"], int(coarse_vertices), origin=volume["origin"],
+                           direction=volume["direction"], particle_density=particle_density, seed=seed)
+        held = _held(meta, surf, volume)
     if conform_held:
+        if "rule" not in meta["fixed"]:
+            raise ValueError(f"conform_held needs a geometric held rule; {meta['name']} is held by "
+                             f"{meta['fixed'].get('kind', 'its vertex list')} (fixed.description: "
+                             f"{meta['fixed'].get('description')!r})")
         from mjbem.surfaces.conform import conforming_mesh
 
         fv = np.asarray(surf.fine.vertices, dtype=np.float64)
@@ -124,20 +136,6 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
         cv = np.asarray(surf.coarse.vertices, dtype=np.float64)
         cv, cf, held = conforming_mesh(cv, np.asarray(surf.coarse.faces, dtype=np.int64), fv, ff,
                                        meta["fixed"]["rule"], n_target=len(cv))
-        surf = _surfaces_from_arrays(fv, ff, cv, cf, particle_density, seed)
+        surf = from_meshes(fv, ff, cv, cf, particle_density=particle_density, seed=seed)
     surf = dataclasses.replace(surf, fixed=held)
     return OrganModel(name=meta["name"], surfaces=surf, fixed=held, material=dict(meta["material"]), meta=meta)
-
-
-def _surfaces_from_arrays(fv, ff, cv, cf, particle_density, seed):
-    """OrganSurfaces from stored meshes (no remeshing), checked on the way in."""
-    fv, ff = _surfaces.check_surface(fv, ff)
-    cv, cf = _surfaces.check_surface(cv, cf)
-    fine = trimesh.Trimesh(fv, ff, process=False)
-    coarse = trimesh.Trimesh(cv, cf, process=False)
-    particles, pmap, rmap = _surfaces._particles_and_maps(coarse, fine, particle_density, seed, {})
-    return _surfaces.OrganSurfaces(
-        fine=fine, coarse=coarse, particles=particles, particle_map=pmap, render_map=rmap,
-        fine_quality=_surfaces.mesh_quality(fv, ff), coarse_quality=_surfaces.mesh_quality(cv, cf),
-        max_deviation=_surfaces._deviation(cv, cf, fv, ff),
-    )

@@ -43,20 +43,22 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-__all__ = ["Material", "PAPER_TIME_UNIT"]
+from mjbem import checks
+
+__all__ = ["Material", "PAPER_TIME_UNIT", "PRESETS"]
 
 #: Time unit (s) in which we read the paper's dimensionless spring stiffness and damping.
 PAPER_TIME_UNIT = 0.1
 
 
-def _check_finite(name: str, value: float) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value}")
-    return value
+#: The presets (:meth:`Material.preset`): porcine liver and kidney, points inside the paper's
+#: ranges (SI units; stiffness and damping per unit particle mass).
+PRESETS = {
+    "porcine_liver": {"young_modulus": 100.0e3, "poisson_ratio": 0.48, "density": 1050.0,
+                      "stiffness": 40.0, "damping": 6.0},
+    "porcine_kidney": {"young_modulus": 110.0e3, "poisson_ratio": 0.47, "density": 1050.0,
+                       "stiffness": 60.0, "damping": 8.0},
+}
 
 
 @dataclass(frozen=True)
@@ -100,21 +102,10 @@ class Material:
     damping: float = 6.0
 
     def __post_init__(self) -> None:
-        E = _check_finite("young_modulus", self.young_modulus)
-        nu = _check_finite("poisson_ratio", self.poisson_ratio)
-        rho = _check_finite("density", self.density)
-        k = _check_finite("stiffness", self.stiffness)
-        d = _check_finite("damping", self.damping)
-        if E <= 0.0:
-            raise ValueError(f"young_modulus must be > 0 Pa, got {E}")
-        if not -1.0 < nu <= 0.5:
-            raise ValueError(f"poisson_ratio must lie in (-1, 0.5], got {nu}")
-        if rho <= 0.0:
-            raise ValueError(f"density must be > 0 kg/m^3, got {rho}")
-        if k <= 0.0:
-            raise ValueError(f"stiffness must be > 0 (1/s^2, per unit particle mass), got {k}")
-        if d < 0.0:
-            raise ValueError(f"damping must be >= 0 (1/s, per unit particle mass), got {d}")
+        E, nu = checks.check_material(self.young_modulus, self.poisson_ratio)
+        rho = checks.positive("density", self.density, "kg/m^3")
+        k = checks.positive("stiffness", self.stiffness, "1/s^2, per unit particle mass")
+        d = checks.nonnegative("damping", self.damping, "1/s, per unit particle mass")
         # Store plain floats (so that e.g. numpy scalars compare and hash like floats).
         for name, value in zip(
             ("young_modulus", "poisson_ratio", "density", "stiffness", "damping"),
@@ -133,8 +124,7 @@ class Material:
         E 100 kPa, nu 0.48, rho 1050 kg/m^3, paper k 0.4 and d 0.6 (``k`` 40 1/s^2,
         ``d`` 6 1/s: 1.0 Hz, damping ratio 0.47).
         """
-        return cls(young_modulus=100.0e3, poisson_ratio=0.48, density=1050.0, stiffness=40.0,
-                   damping=6.0)
+        return cls.preset("porcine_liver")
 
     @classmethod
     def porcine_kidney(cls) -> "Material":
@@ -143,8 +133,15 @@ class Material:
         E 110 kPa, nu 0.47, rho 1050 kg/m^3, paper k 0.6 and d 0.8 (``k`` 60 1/s^2,
         ``d`` 8 1/s: 1.23 Hz, damping ratio 0.52).
         """
-        return cls(young_modulus=110.0e3, poisson_ratio=0.47, density=1050.0, stiffness=60.0,
-                   damping=8.0)
+        return cls.preset("porcine_kidney")
+
+    @classmethod
+    def preset(cls, name: str) -> "Material":
+        """A preset by name: one of :data:`PRESETS` (``"porcine_liver"``, ``"porcine_kidney"``)."""
+        try:
+            return cls(**PRESETS[name])
+        except (KeyError, TypeError):
+            raise ValueError(f"unknown material preset {name!r}; one of {sorted(PRESETS)}") from None
 
     @classmethod
     def from_paper(
@@ -177,15 +174,13 @@ class Material:
         -------
         material : Material
         """
-        tau = _check_finite("time_unit", time_unit)
-        if tau <= 0.0:
-            raise ValueError(f"time_unit must be > 0 s, got {tau}")
+        tau = checks.positive("time_unit", time_unit, "s")
         return cls(
-            young_modulus=1.0e3 * _check_finite("young_modulus_kpa", young_modulus_kpa),
+            young_modulus=1.0e3 * checks.finite("young_modulus_kpa", young_modulus_kpa, "kPa"),
             poisson_ratio=poisson_ratio,
-            density=1.0e3 * _check_finite("density_g_cm3", density_g_cm3),
-            stiffness=_check_finite("stiffness", stiffness) / tau**2,
-            damping=_check_finite("damping", damping) / tau,
+            density=1.0e3 * checks.finite("density_g_cm3", density_g_cm3, "g/cm^3"),
+            stiffness=checks.finite("stiffness", stiffness) / tau**2,
+            damping=checks.finite("damping", damping) / tau,
         )
 
     def replace(self, **changes: float) -> "Material":

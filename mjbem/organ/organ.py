@@ -26,9 +26,15 @@ from types import SimpleNamespace
 import numpy as np
 from scipy import sparse
 
-from mjbem.surfaces.interp import barycentric_map
-from mjbem.organ.material import Material
+from mjbem import checks
+from mjbem.constants import DEFAULT_MASK_SCALE
+from mjbem.organ.loads import (NO_LOAD, NodalLoad, TargetMap, check_barycentric, check_forces,
+                               check_indices, check_sorted_load, project_points)
+from mjbem.organ.material import PRESETS, Material
 from mjbem.organ.springs import SpringLayer
+from mjbem.surfaces.interp import barycentric_map
+from mjbem.surfaces.meshcheck import signed_volume
+from mjbem.surfaces.particles import particle_area_shares
 
 __all__ = ["Organ", "OrganState", "SETTLE_TOLERANCE", "SETTLE_CHECK_INTERVAL"]
 
@@ -41,17 +47,6 @@ SETTLE_TOLERANCE = 1.0e-9
 #: While the load is unchanged, the settle test (two passes over the state) runs every this many
 #: steps, so that its cost is a small fraction of a spring update.
 SETTLE_CHECK_INTERVAL = 8
-
-#: Barycentric coordinates given to :meth:`Organ.apply_forces` must sum to 1 within this.
-BARYCENTRIC_TOLERANCE = 1.0e-6
-
-
-_NO_LOAD = (np.zeros(0, np.int64), np.zeros((0, 3)))
-
-try:  # y += A X for CSR A and dense X, in place: SciPy's kernel behind csr @ dense.
-    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
-except ImportError:  # pragma: no cover
-    _csr_matvecs = None
 
 
 class OrganState(SimpleNamespace):
@@ -84,7 +79,7 @@ def _surface_arrays(surfaces):
             "surfaces must provide .coarse (.vertices, .faces) and .particles (.positions, .face, "
             f".barycentric), like mjbem.surfaces.build.OrganSurfaces; {exc}"
         ) from None
-    n, p = len(vertices), len(positions)
+    p = len(positions)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"coarse mesh must be (n, 3) vertices and (f, 3) faces; got "
                          f"{vertices.shape} and {faces.shape}")
@@ -105,34 +100,6 @@ def _surface_arrays(surfaces):
         if render_map is not None:
             break
     return vertices, faces, positions, face, bary, fine, render_map
-
-
-def _coarse_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Enclosed volume of a closed, outward-oriented triangle mesh (m^3), divergence theorem."""
-    a, b, c = (vertices[faces[:, i]] for i in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
-
-
-def _particle_area_shares(vertices, faces, B) -> np.ndarray:
-    """Each particle's share of the surface area, summing to 1.
-
-    The lumped area of each coarse vertex (a third of its faces' areas) is split among the
-    particles in proportion to their barycentric weight on that vertex; vertices that no
-    particle touches are left out and the shares renormalized. With particles at the coarse
-    vertices (density 1) a particle's share is its vertex's lumped area.
-    """
-    a, b, c = (vertices[faces[:, i]] for i in range(3))
-    face_area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    lumped = np.bincount(faces.reshape(-1), weights=np.repeat(face_area / 3.0, 3),
-                         minlength=len(vertices))
-    support = np.asarray(B.sum(axis=0)).reshape(-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        per_weight = np.where(support > 0, lumped / support, 0.0)
-    share = B @ per_weight
-    total = share.sum()
-    if not total > 0:
-        raise ValueError("particles carry no surface area: check their faces and barycentric coordinates")
-    return share / total
 
 
 class Organ:
@@ -166,7 +133,7 @@ class Organ:
     particle_masses : (p,) float or float, optional
         Particle masses (kg). Default: the organ's mass ``density * volume`` (volume enclosed
         by the coarse mesh) shared among the particles by surface-area fraction (see
-        :func:`_particle_area_shares`). The masses do not change the motion (the spring rates
+        :func:`mjbem.surfaces.particles.particle_area_shares`). The masses do not change the motion (the spring rates
         are per unit mass); they set :meth:`spring_forces` and :meth:`kinetic_energy`.
     render_map : (r, p) sparse or dense, optional
         Particle displacements -> render-vertex displacements (rows normalized). Default: the
@@ -188,6 +155,9 @@ class Organ:
     fixed : (n,) bool
     particle_masses : (p,) float
         kg.
+    volume : float
+        Volume enclosed by the coarse mesh (m^3); set when the masses come from the density
+        (``particle_masses`` not given).
     """
 
     def __init__(
@@ -197,7 +167,7 @@ class Organ:
         *,
         fixed=None,
         compliance=None,
-        mask_scale: float | None = 0.02,
+        mask_scale: float | None = DEFAULT_MASK_SCALE,
         mask=None,
         particle_masses=None,
         render_map=None,
@@ -218,18 +188,11 @@ class Organ:
         self.fixed = self._fixed_mask(fixed, compliance, surfaces, n)
         self._free = np.flatnonzero(~self.fixed)
         self.compliance = self._compliance(compliance, material, cache)
-        self._fast_product = hasattr(self.compliance, "free_displacement")
         self.mask = mask if mask is not None else self._default_mask(mask_scale)
         self._response = self._masked_compliance()
 
         B = barycentric_map(faces, face, bary, n)
         self.barycentric_map = B
-        self._B_free = B[:, self._free].tocsr()
-        self._B_free.sort_indices()
-        self._B_free.data = self._B_free.data.astype(np.float64)
-        self._B_free.indices = self._B_free.indices.astype(np.int64)
-        self._B_free.indptr = self._B_free.indptr.astype(np.int64)
-        self._product = self._compiled_product()
         self.particle_masses = self._masses(particle_masses, material, B)
         self._render_map = self._check_render_map(render_map if render_map is not None else own_map, fine)
         self._fine_rest = None if fine is None else np.asarray(fine.vertices, dtype=float).copy()
@@ -239,9 +202,9 @@ class Organ:
         self._x = positions.copy()
         self._v = np.zeros((p, 3))
         self._targets = positions.copy()
-        self._load = np.zeros((n, 3))          # nodal forces on coarse vertices, before the mask
-        self._touched: list[np.ndarray] = []   # vertex ids written since the last clear
-        self._touched_unique = True            # _touched is one sorted array of distinct ids
+        self._target_map = TargetMap(B, self._free, self._rest)
+        self._target_map.use(self.compliance, self._response, self.mask)
+        self._loads = NodalLoad(n)             # nodal forces on coarse vertices, before the mask
         self._fixed_force = np.zeros(3)        # part of the load taken by the support (N)
         self._free_force = np.zeros(3)         # part of the load carried elastically (N)
         self._felt = np.zeros((1, 3))          # the free load filtered by the spring dynamics
@@ -249,16 +212,14 @@ class Organ:
         self._time = 0.0
 
         self.integrator = integrator
-        self.settle_tolerance = float(settle_tolerance)
-        if not (np.isfinite(self.settle_tolerance) and self.settle_tolerance >= 0):
-            raise ValueError(f"settle_tolerance must be finite and >= 0 m, got {settle_tolerance}")
+        self.settle_tolerance = checks.nonnegative("settle_tolerance", settle_tolerance, "m")
         self._material = material
         self._build_springs()
         self._checked_dt = None  # last dt checked for RK2 stability
         self._dirty = False      # load changed since targets were computed
         self._settled = True     # particles sit exactly on their targets with zero velocity
         self._static_steps = 0   # steps since the load last changed
-        self._last_load = _NO_LOAD  # (indices, forces) on free vertices behind the targets
+        self._last_load = NO_LOAD  # (indices, forces) on free vertices behind the targets
 
         self._x_view, self._v_view = _as_readonly(self._x), _as_readonly(self._v)
         self._targets_view = _as_readonly(self._targets)
@@ -292,8 +253,7 @@ class Organ:
         if material is None:
             spec = dict(getattr(model, "material", None) or {})
             preset = spec.pop("preset", None)
-            material = getattr(Material, preset)() if preset in ("porcine_liver", "porcine_kidney") \
-                else Material()
+            material = Material.preset(preset) if preset in PRESETS else Material()
             fields = {k: spec[k] for k in ("young_modulus", "poisson_ratio", "density",
                                            "stiffness", "damping") if k in spec}
             material = material.replace(**fields) if fields else material
@@ -349,23 +309,6 @@ class Organ:
             return None
         return self.compliance.masked(self.mask.matrix)
 
-    def _compiled_product(self):
-        """``(unit, position, 1/E)`` for the compiled target update when the operator a step
-        applies is a :class:`mjbem.bem.operator.Compliance` (its float32 ``unit_operator`` over the free
-        vertices, this organ's free vertices), else None (the operator's own product)."""
-        op = self._response if self._response is not None else (
-            self.compliance if self.mask is None else None)
-        unit = getattr(op, "unit_operator", None)
-        free = getattr(op, "free", None)
-        if unit is None or free is None or not np.array_equal(np.asarray(free), self._free):
-            return None
-        unit = np.asarray(unit)
-        if unit.dtype != np.float32 or unit.shape != (3 * len(self._free), 3 * len(self._free)):
-            return None
-        position = np.full(self.n_vertices, -1, np.int64)
-        position[self._free] = np.arange(len(self._free))
-        return unit, position, 1.0 / float(op.young_modulus)
-
     def _default_mask(self, mask_scale):
         if mask_scale is None:
             return None
@@ -383,14 +326,14 @@ class Organ:
                 raise ValueError(f"particle_masses must be finite and > 0 kg; particle {i} has {m[i]}")
             self._masses_given = True
             return m
-        volume = _coarse_volume(self._coarse_vertices, self._coarse_faces)
+        volume = signed_volume(self._coarse_vertices, self._coarse_faces)
         if not volume > 0:
             raise ValueError(f"the coarse mesh encloses volume {volume} m^3: it must be closed and "
                              "outward-oriented to give the organ's mass")
         self._masses_given = False
         self.volume = volume
-        return material.density * volume * _particle_area_shares(self._coarse_vertices,
-                                                                 self._coarse_faces, B)
+        return material.density * volume * particle_area_shares(self._coarse_vertices,
+                                                                self._coarse_faces, B)
 
     def _check_render_map(self, render_map, fine):
         if render_map is None:
@@ -432,7 +375,7 @@ class Organ:
             self.compliance = self.compliance.with_young_modulus(material.young_modulus)
             if self._response is not None:
                 self._response = self._response.with_young_modulus(material.young_modulus)
-            self._product = self._compiled_product()
+            self._target_map.use(self.compliance, self._response, self.mask)
             self._dirty = True
             self._last_load = None  # same load, new targets
         if material.density != old.density and not self._masses_given:
@@ -446,63 +389,6 @@ class Organ:
     # -----------------------------------------------------------------------------------------
     # loads
     # -----------------------------------------------------------------------------------------
-
-    def _check_forces(self, forces) -> np.ndarray:
-        f = np.asarray(forces, dtype=float)
-        if f.ndim == 1:
-            f = f[None, :]
-        if f.ndim != 2 or f.shape[1] != 3:
-            raise ValueError(f"forces must have shape (k, 3) (N); got {np.shape(forces)}")
-        bad = ~np.isfinite(f).all(axis=1)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"forces must be finite; force {i} is {f[i].tolist()} "
-                             f"({int(bad.sum())} non-finite in all)")
-        return f
-
-    @staticmethod
-    def _check_indices(name, indices, k, size):
-        idx = np.asarray(indices)
-        if idx.ndim == 0:
-            idx = idx[None]
-        if idx.ndim != 1 or idx.shape[0] != k or not np.issubdtype(idx.dtype, np.integer):
-            raise ValueError(f"{name} must be ({k},) integers, one per force; got {np.shape(indices)} {idx.dtype}")
-        if k and (idx.min() < 0 or idx.max() >= size):
-            i = int(np.flatnonzero((idx < 0) | (idx >= size))[0])
-            raise ValueError(f"{name} must lie in [0, {size}); entry {i} is {int(idx[i])}")
-        return idx.astype(np.int64)
-
-    def _check_barycentric(self, barycentric, k):
-        w = np.asarray(barycentric, dtype=float)
-        if w.ndim == 1:
-            w = w[None, :]
-        if w.shape != (k, 3):
-            raise ValueError(f"barycentric must have shape ({k}, 3); got {np.shape(barycentric)}")
-        bad = ~np.isfinite(w).all(axis=1) | (np.abs(w.sum(axis=1) - 1.0) > BARYCENTRIC_TOLERANCE)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"barycentric coordinates must be finite and sum to 1; row {i} is {w[i].tolist()}")
-        return w
-
-    def _project(self, points, k):
-        pts = np.asarray(points, dtype=float)
-        if pts.ndim == 1:
-            pts = pts[None, :]
-        if pts.shape != (k, 3):
-            raise ValueError(f"points must have shape ({k}, 3) (m); got {np.shape(points)}")
-        bad = ~np.isfinite(pts).all(axis=1)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"points must be finite; point {i} is {pts[i].tolist()}")
-        import trimesh
-
-        from mjbem.surfaces.build import _Projector
-
-        projector = _Projector(self._coarse_vertices, self._coarse_faces)
-        closest, tri = projector.closest_exact(pts)
-        w = trimesh.triangles.points_to_barycentric(projector.triangles[tri], closest)
-        w = np.clip(w, 0.0, None)
-        return tri.astype(np.int64), w / w.sum(axis=1, keepdims=True)
 
     def apply_forces(self, forces, *, particles=None, faces=None, barycentric=None, points=None,
                      vertices=None) -> None:
@@ -528,7 +414,7 @@ class Organ:
         particles : (k,) int, optional
         faces : (k,) int, optional
         barycentric : (k, 3) float, optional
-            Non-negative, rows summing to 1 (within :data:`BARYCENTRIC_TOLERANCE`).
+            Non-negative, rows summing to 1 (within :data:`mjbem.organ.loads.BARYCENTRIC_TOLERANCE`).
         points : (k, 3) float, optional
         vertices : (k,) int, optional
 
@@ -538,7 +424,7 @@ class Organ:
             A non-finite force (naming its index), wrong shapes, indices out of range, invalid
             barycentric coordinates, or not exactly one placement.
         """
-        f = self._check_forces(forces)
+        f = check_forces(forces)
         k = f.shape[0]
         given = [name for name, value in (("particles", particles), ("faces", faces),
                                           ("points", points), ("vertices", vertices))
@@ -549,35 +435,27 @@ class Organ:
         if (barycentric is not None) != (faces is not None):
             raise ValueError("faces and barycentric go together")
         if vertices is not None:
-            idx = self._check_indices("vertices", vertices, k, self.n_vertices)
+            idx = check_indices("vertices", vertices, k, self.n_vertices)
             self._add_nodal(idx, f)
             return
         if particles is not None:
-            pid = self._check_indices("particles", particles, k, self.n_particles)
+            pid = check_indices("particles", particles, k, self.n_particles)
             tri, w = self._particle_face[pid], self._particle_bary[pid]
         elif faces is not None:
-            tri = self._check_indices("faces", faces, k, len(self._coarse_faces))
-            w = self._check_barycentric(barycentric, k)
+            tri = check_indices("faces", faces, k, len(self._coarse_faces))
+            w = check_barycentric(barycentric, k)
         else:
-            tri, w = self._project(points, k)
+            tri, w = project_points(self._coarse_vertices, self._coarse_faces, points, k)
         corners = self._coarse_faces[tri].reshape(-1)
         self._add_nodal(corners, (w[:, :, None] * f[:, None, :]).reshape(-1, 3))
 
     def _add_nodal(self, idx: np.ndarray, f: np.ndarray) -> None:
-        if idx.size == 0:
-            return
-        np.add.at(self._load, idx, f)
-        self._touched.append(idx)
-        self._touched_unique = False
-        self._dirty = True
+        if self._loads.add(idx, f):
+            self._dirty = True
 
     def clear_forces(self) -> None:
         """Remove the whole load (the organ then recovers with its viscosity)."""
-        if self._touched:
-            for touched in self._touched:
-                self._load[touched] = 0.0
-            self._touched = []
-            self._touched_unique = True
+        if self._loads.clear():
             self._dirty = True
 
     def set_load(self, vertices, forces) -> None:
@@ -594,23 +472,10 @@ class Organ:
         forces : (k, 3) float
             Their forces (N), finite.
         """
-        idx = np.asarray(vertices)
-        f = np.asarray(forces, dtype=float)
-        k = idx.shape[0] if idx.ndim == 1 else -1
-        if k < 0 or idx.dtype.kind not in "iu" or f.shape != (k, 3):
-            raise ValueError(f"set_load needs vertices (k,) integers and forces (k, 3); got "
-                             f"{idx.shape} {idx.dtype} and {f.shape}")
-        if k and (idx[0] < 0 or idx[-1] >= self.n_vertices or (k > 1 and np.any(idx[1:] <= idx[:-1]))):
-            raise ValueError(f"vertices must be strictly increasing in [0, {self.n_vertices})")
-        if not np.isfinite(f.sum()):
-            raise ValueError(f"forces must be finite; got {int((~np.isfinite(f)).any(axis=1).sum())} "
-                             "non-finite rows")
+        idx, f = check_sorted_load(vertices, forces, self.n_vertices)
         self.clear_forces()
-        if k:
-            idx = idx.astype(np.int64, copy=False)
-            self._load[idx] = f
-            self._touched = [idx]
-            self._touched_unique = True
+        if len(idx):
+            self._loads.replace(idx, f)
             self._dirty = True
 
     @property
@@ -624,10 +489,7 @@ class Organ:
         forces : (m, 3) float
             Their forces (N).
         """
-        if not self._touched:
-            return np.zeros(0, np.int64), np.zeros((0, 3))
-        idx = np.unique(np.concatenate(self._touched))
-        return idx, self._load[idx].copy()
+        return self._loads.current()
 
     def forces_for_displacement(self, vertices, displacements) -> np.ndarray:
         """Forces at a few free coarse vertices that put their targets at given displacements.
@@ -651,9 +513,9 @@ class Organ:
         forces : (k, 3) float
             N.
         """
-        u = self._check_forces(displacements)
+        u = check_forces(displacements, "displacements", "m", "displacement")
         k = u.shape[0]
-        idx = self._check_indices("vertices", vertices, k, self.n_vertices)
+        idx = check_indices("vertices", vertices, k, self.n_vertices)
         if len(np.unique(idx)) != k:
             raise ValueError("vertices must be distinct")
         if self.fixed[idx].any():
@@ -664,18 +526,13 @@ class Organ:
             unit = np.zeros((k, 3))
             unit[j // 3, j % 3] = 1.0
             C[:, j] = self._free_response(idx, unit)[idx].reshape(-1)
-        current = self._free_response(*self.load)[idx] if self._touched else np.zeros((k, 3))
+        current = self._free_response(*self.load)[idx] if self._loads.touched else np.zeros((k, 3))
         return np.linalg.solve(C, (u - current).reshape(-1)).reshape(k, 3)
 
     def _free_response(self, idx, f) -> np.ndarray:
         """(n, 3) coarse displacement of nodal forces on free vertices (mask, compliance)."""
         keep = ~self.fixed[idx]
-        idx, f = idx[keep], f[keep]
-        if self._response is not None:
-            return self._response.displacement(f, indices=idx)
-        if self.mask is not None and idx.size:
-            idx, f = self.mask.spread(idx, f)
-        return self.compliance.displacement(f, indices=idx)
+        return self._target_map.displacement(idx[keep], f[keep])
 
     # -----------------------------------------------------------------------------------------
     # stepping
@@ -688,26 +545,8 @@ class Organ:
         forces cleared and applied again, keeps the targets and the settle count.
         """
         self._dirty = False
-        if self._touched:
-            if len(self._touched) == 1 and self._touched_unique:   # set_load: sorted, distinct
-                idx = self._touched[0]
-            else:
-                idx = np.unique(np.concatenate(self._touched))
-                self._touched = [idx]
-            self._touched_unique = True
-            f = self._load[idx]
-            held = self.fixed[idx]
-            if held.any():
-                self._fixed_force[:] = f[held].sum(axis=0)
-                idx, f = idx[~held], f[~held]
-            else:
-                self._fixed_force[:] = 0.0
-            nonzero = np.any(f != 0.0, axis=1)
-            if not nonzero.all():
-                idx, f = idx[nonzero], f[nonzero]
-        else:
-            self._fixed_force[:] = 0.0
-            idx, f = _NO_LOAD
+        idx, f, held_force = self._loads.on_free(self.fixed)
+        self._fixed_force[:] = 0.0 if held_force is None else held_force
         last = self._last_load
         if last is not None and np.array_equal(idx, last[0]) and np.array_equal(f, last[1]):
             return                                   # same load: the targets stand
@@ -717,29 +556,8 @@ class Organ:
         self._settled = False
         if idx.size == 0:
             self._targets[...] = self._rest
-            self._targets_revision += 1
-            return
-        if self._product is not None:               # compiled: rows of the unit operator,
-            unit, position, inv_e = self._product    # then the barycentric map, one pass
-            _targets_kernel()(unit, position, inv_e, idx, f, self._B_free.indptr,
-                              self._B_free.indices, self._B_free.data, self._rest, self._targets)
-            self._targets_revision += 1
-            return
-        if self._response is not None:
-            u_free = self._response.free_displacement(idx, f).reshape(-1, 3)
-            self._map_to_targets(u_free)
-            return
-        if self.mask is not None:
-            idx, f = self.mask.spread(idx, f)
-        if self._fast_product:
-            u_free = self.compliance.free_displacement(idx, f).reshape(-1, 3)
         else:
-            u_free = self.compliance.displacement(f, indices=idx)[self._free]
-        self._map_to_targets(u_free)
-
-    def _map_to_targets(self, u_free) -> None:
-        """``targets = rest + B_free @ u_free`` without temporaries."""
-        self.targets_for(u_free, out=self._targets)
+            self._target_map.compute(idx, f, self._targets)
         self._targets_revision += 1
 
     def targets_for(self, free_displacements, out=None) -> np.ndarray:
@@ -761,19 +579,7 @@ class Organ:
         (p, 3) float
             Particle targets (m).
         """
-        B = self._B_free
-        u = np.ascontiguousarray(free_displacements, dtype=np.float64).reshape(-1, 3)
-        if u.shape[0] != B.shape[1]:
-            raise ValueError(f"free_displacements must be ({B.shape[1]}, 3); got {u.shape}")
-        if out is None:
-            out = np.empty_like(self._targets)
-        if _csr_matvecs is None:  # pragma: no cover - private SciPy API moved
-            np.add(self._rest, B @ u, out=out)
-            return out
-        np.copyto(out, self._rest)
-        _csr_matvecs(B.shape[0], B.shape[1], 3, B.indptr, B.indices, B.data, u.reshape(-1),
-                     out.reshape(-1))
-        return out
+        return self._target_map.targets_for(free_displacements, out)
 
     def step(self, dt: float) -> None:
         """Advance the organ by ``dt`` seconds under its current load.
@@ -787,9 +593,7 @@ class Organ:
         dt : float
             Step (s), > 0. Any size with the exact integrator.
         """
-        dt = float(dt)
-        if not (np.isfinite(dt) and dt > 0.0):
-            raise ValueError(f"dt must be finite and > 0 s, got {dt}")
+        dt = checks.positive("dt", dt, "s")
         self._time += dt
         if self.integrator == "rk2" and dt != self._checked_dt:
             self._check_rk2(dt)
@@ -839,9 +643,7 @@ class Organ:
     def reset(self) -> None:
         """Restore the rest state exactly: rest positions (bit for bit), zero velocities, no
         load, zero reaction, time 0. The material is kept."""
-        self._load[...] = 0.0
-        self._touched = []
-        self._touched_unique = True
+        self._loads.reset()
         self._x[...] = self._rest
         self._v[...] = 0.0
         self._revision += 1
@@ -855,14 +657,13 @@ class Organ:
         self._dirty = False
         self._settled = True
         self._static_steps = 0
-        self._last_load = _NO_LOAD
+        self._last_load = NO_LOAD
 
     def get_state(self) -> OrganState:
         """A copy of the full dynamic state (for :meth:`set_state`: replays are bit-identical)."""
         return OrganState(
             positions=self._x.copy(), velocities=self._v.copy(), targets=self._targets.copy(),
-            load=self._load.copy(), touched=[t.copy() for t in self._touched],
-            touched_unique=self._touched_unique,
+            **self._loads.snapshot(),
             fixed_force=self._fixed_force.copy(), free_force=self._free_force.copy(),
             felt=self._felt.copy(), felt_rate=self._felt_rate.copy(), time=self._time,
             dirty=self._dirty, settled=self._settled, static_steps=self._static_steps,
@@ -871,16 +672,14 @@ class Organ:
 
     def set_state(self, state: OrganState) -> None:
         """Restore a state taken with :meth:`get_state` on this organ."""
-        if state.positions.shape != self._x.shape or state.load.shape != self._load.shape:
+        if state.positions.shape != self._x.shape or state.load.shape != self._loads.forces.shape:
             raise ValueError("state belongs to an organ of another size")
         self._x[...] = state.positions
         self._v[...] = state.velocities
         self._revision += 1
         self._targets_revision += 1
         self._targets[...] = state.targets
-        self._load[...] = state.load
-        self._touched = [t.copy() for t in state.touched]
-        self._touched_unique = len(self._touched) <= 1 and getattr(state, "touched_unique", False)
+        self._loads.restore(state.load, state.touched, getattr(state, "touched_unique", False))
         self._fixed_force[:] = state.fixed_force
         self._free_force[:] = state.free_force
         self._felt[...] = state.felt
@@ -903,10 +702,7 @@ class Organ:
     def at_rest(self) -> bool:
         """True when nothing loads the organ and its particles sit at rest on their rest
         positions: :meth:`step` then costs almost nothing."""
-        return self._settled and not self._dirty and not self._touched_nonzero()
-
-    def _touched_nonzero(self) -> bool:
-        return bool(self._touched) and bool(np.any(self._load[np.concatenate(self._touched)] != 0.0))
+        return self._settled and not self._dirty and not self._loads.any_nonzero()
 
     @property
     def settled(self) -> bool:
@@ -1015,7 +811,7 @@ class Organ:
         if self._render_map is None or self._fine_rest is None:
             raise ValueError("this organ has no render mesh and particle -> render map "
                              "(surfaces.fine and its map, or render_map=...)")
-        if self._settled and not self._touched_nonzero():
+        if self._settled and not self._loads.any_nonzero():
             return self._fine_rest.copy()
         return self._fine_rest + self._render_map @ (self._x - self._rest)
 
@@ -1058,40 +854,3 @@ class Organ:
     def mass(self) -> float:
         """Total particle mass (kg)."""
         return float(self.particle_masses.sum())
-
-
-_TARGETS_KERNEL = None
-
-
-def _targets_kernel():
-    """Compiled load -> particle targets: ``u = sum_r f_r / E * unit[3 position(v_r) + a]`` in
-    float32 (as :meth:`mjbem.bem.operator.Compliance.free_displacement`, row by row, in the same order),
-    then ``targets = rest + B_free u`` (as ``Organ.targets_for``, in the same order)."""
-    global _TARGETS_KERNEL
-    if _TARGETS_KERNEL is None:
-        from numba import njit
-
-        @njit(cache=True)
-        def kernel(unit, position, inv_e, idx, f, indptr, indices, data, rest, targets):
-            m = unit.shape[1]
-            u = np.zeros(m, np.float32)
-            for r in range(idx.shape[0]):
-                p = position[idx[r]]
-                if p < 0:
-                    continue
-                for a in range(3):
-                    w = np.float32(f[r, a] * inv_e)
-                    row = unit[3 * p + a]
-                    for j in range(m):
-                        u[j] += w * row[j]
-            for i in range(rest.shape[0]):
-                t0, t1, t2 = rest[i, 0], rest[i, 1], rest[i, 2]
-                for q in range(indptr[i], indptr[i + 1]):
-                    c = indices[q]
-                    b = data[q]
-                    t0 += b * np.float64(u[3 * c])
-                    t1 += b * np.float64(u[3 * c + 1])
-                    t2 += b * np.float64(u[3 * c + 2])
-                targets[i, 0], targets[i, 1], targets[i, 2] = t0, t1, t2
-        _TARGETS_KERNEL = kernel
-    return _TARGETS_KERNEL

@@ -40,6 +40,9 @@ particles here).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+from mjbem import checks
 
 __all__ = ["SpringLayer", "propagator", "INTEGRATORS"]
 
@@ -144,7 +147,7 @@ def propagator(stiffness, damping, mass, dt: float, integrator: str = "exact") -
     """
     k, d, m = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (stiffness, damping, mass)))
     _check_parameters(k, d, m)
-    dt = _check_dt(dt)
+    dt = checks.positive("dt", dt, "s")
     return _coefficient_function(integrator)(k / m, d / m, dt)
 
 
@@ -155,16 +158,6 @@ def _coefficient_function(integrator: str):
         raise ValueError(
             f"integrator must be one of {INTEGRATORS}, got {integrator!r}"
         ) from None
-
-
-def _check_dt(dt) -> float:
-    try:
-        dt = float(dt)
-    except (TypeError, ValueError):
-        raise ValueError(f"dt must be a real number of seconds, got {dt!r}") from None
-    if not (np.isfinite(dt) and dt > 0.0):
-        raise ValueError(f"dt must be finite and > 0 s, got {dt}")
-    return dt
 
 
 def _check_parameters(k: np.ndarray, d: np.ndarray, m: np.ndarray) -> None:
@@ -316,7 +309,7 @@ class SpringLayer:
         """
         if dt == self._cached_dt:        # the hot path: same step as last time
             return self._phi
-        dt = _check_dt(dt)
+        dt = checks.positive("dt", dt, "s")
         if dt != self._cached_dt:
             phi = self._coefficients_of(self._unique[0], self._unique[1], dt)
             if self._uniform:
@@ -334,7 +327,7 @@ class SpringLayer:
         """Largest ``|eigenvalue|`` of the one-step map over the particles: above 1 the error
         grows without bound (RK2 beyond its stability limit); the exact map gives
         ``exp(-slowest decay rate * dt) <= 1``."""
-        phi = self._coefficients_of(self._unique[0], self._unique[1], _check_dt(dt))
+        phi = self._coefficients_of(self._unique[0], self._unique[1], checks.positive("dt", dt, "s"))
         return float(np.abs(np.linalg.eigvals(phi)).max())
 
     def energy(self, positions, velocities, targets) -> np.ndarray:
@@ -440,7 +433,7 @@ class SpringLayer:
         if external_force is None and targets_end is None and isinstance(a11, float):
             # the common step (constant targets, no external force, one set of rates): one
             # compiled pass, the same arithmetic as below in the same order
-            _exact_kernel()(x, v, t, a11, a12, a21, a22, ox, ov)
+            _exact_kernel(x, v, t, a11, a12, a21, a22, ox, ov)
             return ox, ov
         e = self._buffer("e", shape)
         tmp = self._buffer("tmp", shape)
@@ -482,23 +475,14 @@ class SpringLayer:
         return ox, ov
 
 
-_EXACT_KERNEL = None
-
-
-def _exact_kernel():
+@njit(cache=True)
+def _exact_kernel(x, v, t, a11, a12, a21, a22, ox, ov):
     """Compiled ``x - x_t <- a11 (x - x_t) + a12 v``, ``v <- a21 (x - x_t) + a22 v`` (targets
-    constant over the step), elementwise: ``ox``/``ov`` may be ``x``/``v`` themselves."""
-    global _EXACT_KERNEL
-    if _EXACT_KERNEL is None:
-        from numba import njit
-
-        @njit(cache=True)
-        def kernel(x, v, t, a11, a12, a21, a22, ox, ov):
-            for i in range(x.shape[0]):
-                for a in range(3):
-                    e = x[i, a] - t[i, a]
-                    w = v[i, a]
-                    ox[i, a] = (e * a11 + w * a12) + t[i, a]
-                    ov[i, a] = w * a22 + e * a21
-        _EXACT_KERNEL = kernel
-    return _EXACT_KERNEL
+    constant over the step), elementwise: ``ox``/``ov`` may be ``x``/``v`` themselves. The same
+    arithmetic, in the same order, as the NumPy path of :meth:`SpringLayer.step`."""
+    for i in range(x.shape[0]):
+        for a in range(3):
+            e = x[i, a] - t[i, a]
+            w = v[i, a]
+            ox[i, a] = (e * a11 + w * a12) + t[i, a]
+            ov[i, a] = w * a22 + e * a21

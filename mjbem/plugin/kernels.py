@@ -1,28 +1,36 @@
-"""Compiled kernels of the organ coupling (:mod:`mjbem.plugin.coupling`), at module level so that numba's
-on-disk cache serves them across processes (kernels defined inside a function and calling each
-other are closures, which numba recompiles in every process: ~10 s at the first step).
+"""Compiled kernels of the contact geometry and detection (:mod:`mjbem.plugin.geometry`,
+:mod:`mjbem.plugin.detection`), at module level so that numba's on-disk cache serves them across
+processes (kernels defined inside a function and calling each other are closures, which numba
+recompiles in every process: ~10 s at the first step).
 
-``mjbem.plugin.coupling._compiled_geometry()`` hands them out; the NumPy functions of
-:mod:`mjbem.plugin.coupling` (``line_interval``, ``outward_normal``, ``solve_contacts``' fallback) are
-their reference in the tests.
+Where a line along a point's direction enters and leaves a primitive geom (``interval1``), the
+geom's outward normal at the point closest to a point (``normal1``), the winding number of the
+rest surface (the onset test), and :func:`detect`, the whole per-step detection in one call. Their
+NumPy reference is ``tests/plugin_reference.py``.
 """
 
 import numpy as np
 from numba import njit
 
+from mjbem.constants import TINY
+
 
 @njit(cache=True)
 def quad(a, b, c):
+    """Roots ``lo <= hi`` of ``a s^2 + 2 b s + c = 0`` (NaN, NaN where none)."""
     disc = b * b - a * c
-    if disc < 0.0 or a <= 1e-300:
+    if disc < 0.0 or a <= TINY:
         return np.nan, np.nan
     r = np.sqrt(disc)
     return (-b - r) / a, (-b + r) / a
 
+
 @njit(cache=True)
 def slab(w, n, half, lo, hi):
+    """Interval of ``s`` within ``[lo, hi]`` where ``|w + s n| <= half`` on every axis (NaN, NaN
+    where empty)."""
     for k in range(3):
-        if abs(n[k]) < 1e-300:
+        if abs(n[k]) < TINY:
             if abs(w[k]) > half[k]:
                 return np.nan, np.nan
             continue
@@ -35,6 +43,7 @@ def slab(w, n, half, lo, hi):
     if lo > hi:
         return np.nan, np.nan
     return lo, hi
+
 
 @njit(cache=True)
 def interval1(kind, size, pos, R, px, py, pz, dx, dy, dz):
@@ -56,26 +65,11 @@ def interval1(kind, size, pos, R, px, py, pz, dx, dy, dz):
         c_ = (w0 / size[0]) ** 2 + (w1 / size[1]) ** 2 + (w2 / size[2]) ** 2 - 1.0
         lo, hi = quad(a_, b_, c_)
     elif kind == 6:
-        lo, hi = -np.inf, np.inf
-        for k in range(3):
-            wk = w0 if k == 0 else (w1 if k == 1 else w2)
-            nk = n0 if k == 0 else (n1 if k == 1 else n2)
-            if abs(nk) < 1e-300:
-                if abs(wk) > size[k]:
-                    return np.nan, np.nan
-                continue
-            t1 = (-size[k] - wk) / nk
-            t2 = (size[k] - wk) / nk
-            if t1 > t2:
-                t1, t2 = t2, t1
-            lo = max(lo, t1)
-            hi = min(hi, t2)
-        if lo > hi:
-            return np.nan, np.nan
+        lo, hi = slab((w0, w1, w2), (n0, n1, n2), size, -np.inf, np.inf)
     else:  # capsule 3, cylinder 5: axis z, radius size[0], half-length size[1]
         r, h = size[0], size[1]
         ax2 = n0 * n0 + n1 * n1
-        if ax2 <= 1e-300:
+        if ax2 <= TINY:
             if w0 * w0 + w1 * w1 <= r * r:
                 slo, shi = -np.inf, np.inf
             else:
@@ -83,7 +77,7 @@ def interval1(kind, size, pos, R, px, py, pz, dx, dy, dz):
         else:
             slo, shi = quad(ax2, n0 * w0 + n1 * w1, w0 * w0 + w1 * w1 - r * r)
         if slo == slo:
-            if abs(n2) < 1e-300:
+            if abs(n2) < TINY:
                 if abs(w2) <= h:
                     lo, hi = slo, shi
             else:
@@ -104,6 +98,7 @@ def interval1(kind, size, pos, R, px, py, pz, dx, dy, dz):
                     else:
                         lo, hi = cl, ch
     return lo, hi
+
 
 @njit(cache=True)
 def normal1(kind, size, pos, R, px, py, pz):
@@ -135,11 +130,12 @@ def normal1(kind, size, pos, R, px, py, pz):
         g2 = w2 - min(max(w2, -size[1]), size[1])
         inside = rho < size[0] and abs(w2) < size[1]
     norm = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
-    if inside or norm < 1e-300:
+    if inside or norm < TINY:
         return np.nan, np.nan, np.nan
     return ((R[0, 0] * g0 + R[0, 1] * g1 + R[0, 2] * g2) / norm,
             (R[1, 0] * g0 + R[1, 1] * g1 + R[1, 2] * g2) / norm,
             (R[2, 0] * g0 + R[2, 1] * g1 + R[2, 2] * g2) / norm)
+
 
 @njit(cache=True)
 def interval(kind, size, pos, R, points, dirs, lo_out, hi_out):
@@ -147,11 +143,13 @@ def interval(kind, size, pos, R, points, dirs, lo_out, hi_out):
         lo_out[i], hi_out[i] = interval1(kind, size, pos, R, points[i, 0], points[i, 1],
                                          points[i, 2], dirs[i, 0], dirs[i, 1], dirs[i, 2])
 
+
 @njit(cache=True)
 def normal(kind, size, pos, R, points, out):
     for i in range(points.shape[0]):
         out[i, 0], out[i, 1], out[i, 2] = normal1(kind, size, pos, R, points[i, 0],
                                                   points[i, 1], points[i, 2])
+
 
 @njit(cache=True)
 def winding(vertices, faces, q0, q1, q2):
@@ -171,14 +169,9 @@ def winding(vertices, faces, q0, q1, q2):
         total += np.arctan2(num, den)
     return total / (2.0 * np.pi)
 
+
 @njit(cache=True)
-def detect(geoms, kinds, sizes, halves, xpos, xmat, opos, orot, has_prev, prev_pos, prev_mat,
-           coarse, recompute, bounds, coarse_rest, grid_lo, grid_h, grid_dims, grid_start,
-           grid_verts,
-           vp_indptr, vp_indices, tcorners, tweights, rest, normals, held,
-           dirs, dir_geom, warm, touching, inside_geom, edge_max, margin, onset_tol,
-           rest_v, rest_f, mark, slot, stamp, vbuf, pbuf, b_p, b_lo, b_un, b_m, b_g,
-           gpos, gmat, clear, clear_pose, clear_margin, slot_body):
+def detect(geom_table, poses, frame, history, targets, grid, points, state, surface, scratch, limits):
     """Contact detection for all instrument geoms at once (one compiled call per step).
 
     Per geom: its pose in the organ frame (written to ``gpos``, ``gmat``), a world-box test
@@ -191,8 +184,44 @@ def detect(geoms, kinds, sizes, halves, xpos, xmat, opos, orot, has_prev, prev_p
     touching from inside the organ is flagged in ``inside_geom``). Then the points of all
     geoms, each with its deepest geom, sorted by point.
 
-    Returns cand (c,) int, req (c,), cgeom (c,) int, un (c,), m (c, 3), held_contacts int.
+    The arguments, grouped (all arrays, organ frame unless said; :mod:`mjbem.plugin.detection`
+    builds them):
+
+    - ``geom_table = (ids, kinds, sizes, halves, bodies)``: the instrument geoms (MuJoCo ids,
+      ``mjtGeom`` types, sizes, half extents of their boxes, their bodies);
+    - ``poses = (geom_xpos, geom_xmat)``: MuJoCo's, world frame;
+    - ``frame = (pos, rot)``: the organ frame in the world;
+    - ``history = (has_prev, prev_pos, prev_mat, gpos, gmat)``: the geoms' last poses in, this
+      step's written to ``gpos``, ``gmat``;
+    - ``targets = (coarse, recompute, bounds)``: the coarse targets, whether they changed, and
+      their box and largest displacement ``[lo, hi, umax]`` (updated when they did);
+    - ``grid = (rest, lo, h, dims, start, verts)``: the rest grid of the broadphase;
+    - ``points = (vp_indptr, vp_indices, tcorners, tweights, rest, normals, held)``: vertex ->
+      point incidence, how a point's target follows from the coarse targets, the points' rest
+      positions and normals, the points on the held region;
+    - ``state = (dirs, dir_geom, warm, touching, inside_geom, overdriven, clear, clear_pose)``:
+      frozen directions and their geoms, the points in contact at the last step, per geom
+      whether it touches, started inside, asks for more than ``max_indent`` (written), and is
+      known to be clear of the organ (and from where);
+    - ``surface = (vertices, faces)``: the coarse rest surface (winding number);
+    - ``scratch = (mark, slot, stamp, vbuf, pbuf, b_p, b_lo, b_un, b_m, b_g)``: buffers;
+    - ``limits = (edge_max, margin, onset_tol, clear_margin, max_indent)`` (m).
+
+    Returns cand (c,) int, req (c,) (at most ``max_indent``), cgeom (c,) int, un (c,),
+    m (c, 3), held_contacts int, and the deepest indentation asked beyond ``max_indent`` (0.0
+    when none).
     """
+    geoms, kinds, sizes, halves, slot_body = geom_table
+    xpos, xmat = poses
+    opos, orot = frame
+    has_prev, prev_pos, prev_mat, gpos, gmat = history
+    coarse, recompute, bounds = targets
+    coarse_rest, grid_lo, grid_h, grid_dims, grid_start, grid_verts = grid
+    vp_indptr, vp_indices, tcorners, tweights, rest, normals, held = points
+    dirs, dir_geom, warm, touching, inside_geom, overdriven, clear, clear_pose = state
+    rest_v, rest_f = surface
+    mark, slot, stamp, vbuf, pbuf, b_p, b_lo, b_un, b_m, b_g = scratch
+    edge_max, margin, onset_tol, clear_margin, max_indent = limits
     ng = geoms.shape[0]
     n = coarse.shape[0]
     moved = np.zeros(ng)
@@ -488,334 +517,19 @@ def detect(geoms, kinds, sizes, halves, xpos, xmat, opos, orot, has_prev, prev_p
     cgeom = np.empty(nout, np.int64)
     un = np.empty(nout)
     m = np.empty((nout, 3))
+    # past the small-deformation range: the point is pushed max_indent deep, its geom flagged
+    deepest = 0.0
+    for k in range(ng):
+        overdriven[k] = False
     for r in range(nout):
         i = slot[cand[r]]
-        req[r] = -b_lo[i]
+        d = -b_lo[i]
+        if d > max_indent:
+            overdriven[b_g[i]] = True
+            deepest = max(deepest, d)
+            d = max_indent
+        req[r] = d
         cgeom[r] = b_g[i]
         un[r] = b_un[i]
         m[r, 0], m[r, 1], m[r, 2] = b_m[i, 0], b_m[i, 1], b_m[i, 2]
-    return cand, req, cgeom, un, m, held_contacts
-
-@njit(cache=True)
-def capacitance(unit, position, corners, weights, points, dirs, inv_E, vmark, vslot, stamp):
-    """``A = Y X Y^T``: ``X`` the compliance between the constraints' face corners
-    (gathered from the float32 unit operator, ``unit[force dof, displacement dof]``), ``Y``
-    the map of each constraint onto its corners (barycentric weight times direction)."""
-    c = points.shape[0]
-    stamp[0] += 1
-    st = stamp[0]
-    verts = np.empty(3 * c, np.int64)
-    ycol = np.empty((c, 3), np.int64)
-    nv = 0
-    for i in range(c):
-        p = points[i]
-        for q in range(3):
-            if weights[p, q] == 0.0:
-                ycol[i, q] = -1
-                continue
-            v = corners[p, q]
-            if vmark[v] != st:
-                vmark[v] = st
-                vslot[v] = nv
-                verts[nv] = v
-                nv += 1
-            ycol[i, q] = vslot[v]
-    d = 3 * nv
-    X = np.empty((d, d))
-    for b in range(nv):
-        pb = 3 * position[verts[b]]
-        for be in range(3):
-            for a in range(nv):
-                pa = 3 * position[verts[a]]
-                for al in range(3):
-                    X[3 * a + al, 3 * b + be] = unit[pb + be, pa + al] * inv_E
-    T = np.zeros((d, c))
-    for j in range(c):
-        p = points[j]
-        for q in range(3):
-            s = ycol[j, q]
-            if s < 0:
-                continue
-            w = weights[p, q]
-            for be in range(3):
-                val = w * dirs[j, be]
-                if val == 0.0:
-                    continue
-                col = 3 * s + be
-                for r in range(d):
-                    T[r, j] += X[r, col] * val
-    A = np.zeros((c, c))
-    for i in range(c):
-        p = points[i]
-        for q in range(3):
-            s = ycol[i, q]
-            if s < 0:
-                continue
-            w = weights[p, q]
-            for al in range(3):
-                val = w * dirs[i, al]
-                if val == 0.0:
-                    continue
-                r = 3 * s + al
-                for j in range(c):
-                    A[i, j] += val * T[r, j]
-    return A
-
-@njit(cache=True)
-def solve_small(A, b, rtol):
-    """``A^-1 b``, or the minimum-norm least-squares answer (singular values below
-    ``rtol`` of the largest dropped) when ``A`` is (nearly) singular (see ``_solve``)."""
-    ok = True
-    try:
-        x = np.linalg.solve(A, b)
-    except Exception:  # singular
-        ok = False
-        x = np.zeros_like(b)
-    if ok:
-        big = 0.0
-        for i in range(x.shape[0]):
-            if not np.isfinite(x[i]):
-                ok = False
-                break
-            big = max(big, abs(x[i]))
-    if ok:
-        bmax = 0.0
-        dmin = np.inf
-        for i in range(b.shape[0]):
-            bmax = max(bmax, abs(b[i]))
-            dmin = min(dmin, abs(A[i, i]))
-        if big <= 1e3 * (bmax / max(dmin, 1e-300)):
-            return x
-    return np.linalg.lstsq(A, b, rtol)[0]
-
-@njit(cache=True)
-def active_set(A, rhs, uni, active, max_iter, block_iter, tol, rtol):
-    """The active-set loop of :func:`solve_contacts`; ``active`` is updated in place.
-    Returns z, iterations, and whether it gave up (then PGS finishes)."""
-    nc = rhs.shape[0]
-    z = np.zeros(nc)
-    slack = np.empty(nc)
-    it = 0
-    while True:
-        z[:] = 0.0
-        na = 0
-        for i in range(nc):
-            if active[i]:
-                na += 1
-        if na:
-            idx = np.empty(na, np.int64)
-            r = 0
-            for i in range(nc):
-                if active[i]:
-                    idx[r] = i
-                    r += 1
-            Aa = np.empty((na, na))
-            ba = np.empty(na)
-            for r in range(na):
-                ba[r] = rhs[idx[r]]
-                for s in range(na):
-                    Aa[r, s] = A[idx[r], idx[s]]
-            za = solve_small(Aa, ba, rtol)
-            for r in range(na):
-                z[idx[r]] = za[r]
-        any_neg = False
-        any_viol = False
-        zmin, imin = np.inf, -1
-        smin, jmin = np.inf, -1
-        for i in range(nc):
-            s = -rhs[i]
-            for j in range(nc):
-                s += A[i, j] * z[j]
-            slack[i] = s
-            if active[i] and uni[i] and z[i] < 0.0:
-                any_neg = True
-                if z[i] < zmin:
-                    zmin, imin = z[i], i
-            if not active[i] and s < -tol:
-                any_viol = True
-                if s < smin:
-                    smin, jmin = s, i
-        if not any_neg and not any_viol:
-            return z, it, False
-        it += 1
-        if it > max_iter:
-            return z, it, True
-        if it <= block_iter:      # block pivots first: drop all adhesive, add all penetrating
-            for i in range(nc):
-                if active[i] and uni[i] and z[i] < 0.0:
-                    active[i] = False
-            if not any_neg:
-                for i in range(nc):
-                    if not active[i] and slack[i] < -tol:
-                        active[i] = True
-        elif any_neg:             # then one change at a time: most adhesive out first
-            active[imin] = False
-        else:                     # ... else the most penetrating in
-            active[jmin] = True
-
-@njit(cache=True)
-def contacts(A, rhs, uni, warm, has_warm, reg, rtol_c, max_iter, block_iter, rtol):
-    """:func:`solve_contacts` up to the stiffness: the regularized matrix, the tolerance,
-    the initial active set, the active-set loop and the final projection. Returns z, the
-    regularized A, active, iterations, whether the loop gave up, and the tolerance."""
-    nc = rhs.shape[0]
-    Ar = A.copy()
-    if nc:
-        s = 0.0
-        for i in range(nc):
-            s += abs(A[i, i])
-        s = reg * (s / nc)
-        for i in range(nc):
-            Ar[i, i] += s
-    big = 0.0
-    for i in range(nc):
-        big = max(big, abs(rhs[i]))
-    tol = rtol_c * max(1e-12, big)
-    active = np.empty(nc, np.bool_)
-    any_uni = False
-    for i in range(nc):
-        active[i] = (warm[i] if has_warm else rhs[i] > 0) or not uni[i]
-        if uni[i] and active[i]:
-            any_uni = True
-    if has_warm and not any_uni:
-        for i in range(nc):
-            active[i] = rhs[i] > 0 or not uni[i]
-    z, it, gave_up = active_set(Ar, rhs, uni, active, max_iter, block_iter, tol, rtol)
-    if not gave_up:
-        for i in range(nc):
-            if not active[i]:
-                z[i] = 0.0
-            elif uni[i] and z[i] < 0.0:
-                z[i] = 0.0
-    return z, Ar, active, it, gave_up, tol
-
-@njit(cache=True)
-def assemble(cand, req, cgeom, mdir, u_c, gp, gbody, gtarget, u_g, rest, geom_body,
-             body_dofs, dir_geom, coarse, tcorners, tweights, xipos, opos, orot):
-    """The constraints of one step: unilateral contacts (``e = -m``) then three bilateral
-    rows per grasped point; their owners (sorted bodies), the rigid-motion rates ``G`` when
-    an owner has dofs, and the warm start (points in contact at the last step)."""
-    nc = cand.shape[0]
-    ngp = gp.shape[0]
-    mrow = nc + 3 * ngp
-    bodies = np.empty(nc + ngp, np.int64)
-    for i in range(nc):
-        bodies[i] = geom_body[cgeom[i]]
-    for i in range(ngp):
-        bodies[nc + i] = gbody[i]
-    owners = np.unique(bodies)
-    dynamic = False
-    for o in owners:
-        if body_dofs[o]:
-            dynamic = True
-    points = np.empty(mrow, np.int64)
-    e = np.zeros((mrow, 3))
-    rhs = np.empty(mrow)
-    uni = np.zeros(mrow, np.bool_)
-    own = np.empty(mrow, np.int64)
-    warm = np.ones(mrow, np.bool_)
-    for i in range(nc):
-        points[i] = cand[i]
-        s = req[i]
-        for a in range(3):
-            e[i, a] = -mdir[i, a]
-            s += mdir[i, a] * u_c[i, a]
-        rhs[i] = s
-        uni[i] = True
-        own[i] = np.searchsorted(owners, bodies[i])
-        warm[i] = dir_geom[cand[i]] >= 0
-    for r in range(ngp):
-        o = np.searchsorted(owners, gbody[r])
-        for a in range(3):
-            i = nc + 3 * r + a
-            points[i] = gp[r]
-            e[i, a] = 1.0
-            rhs[i] = gtarget[r, a] - rest[gp[r], a] - u_g[r, a]
-            own[i] = o
-    nb = owners.shape[0]
-    G = np.zeros((mrow, 6 * nb if dynamic else 0))
-    if dynamic:
-        com = np.empty((nb, 3))
-        for k in range(nb):
-            for a in range(3):
-                s = 0.0
-                for b in range(3):
-                    s += (xipos[owners[k], b] - opos[b]) * orot[b, a]
-                com[k, a] = s
-        for i in range(mrow):
-            if i < nc:
-                j = cand[i]
-                t = np.zeros(3)
-                for q in range(3):
-                    wq = tweights[j, q]
-                    if wq != 0.0:
-                        for a in range(3):
-                            t[a] += wq * coarse[tcorners[j, q], a]
-            else:
-                t = gtarget[(i - nc) // 3].copy()
-            o = own[i]
-            r0, r1, r2 = t[0] - com[o, 0], t[1] - com[o, 1], t[2] - com[o, 2]
-            e0, e1, e2 = e[i, 0], e[i, 1], e[i, 2]
-            G[i, 6 * o + 0], G[i, 6 * o + 1], G[i, 6 * o + 2] = e0, e1, e2
-            G[i, 6 * o + 3] = r1 * e2 - r2 * e1
-            G[i, 6 * o + 4] = r2 * e0 - r0 * e2
-            G[i, 6 * o + 5] = r0 * e1 - r1 * e0
-    return points, e, rhs, uni, owners, own, G, dynamic, warm
-
-@njit(cache=True)
-def loads(cand, cgeom, mdir, gp, gbody, ginstr, z, geom_body, geom_instrument, owners,
-          corners, weights, n_instruments):
-    """Forces on the organ per loaded point (sorted), their owners and instruments, the
-    nodal split onto their face corners, and the force on each instrument (organ frame)."""
-    nc = cand.shape[0]
-    ngp = gp.shape[0]
-    tot = nc + ngp
-    pts = np.empty(tot, np.int64)
-    F = np.zeros((tot, 3))
-    body = np.empty(tot, np.int64)
-    ins = np.empty(tot, np.int64)
-    keep = np.zeros(tot, np.bool_)
-    for i in range(nc):
-        pts[i] = cand[i]
-        for a in range(3):
-            F[i, a] = -z[i] * mdir[i, a]
-        body[i] = geom_body[cgeom[i]]
-        ins[i] = geom_instrument[cgeom[i]]
-    for r in range(ngp):
-        i = nc + r
-        pts[i] = gp[r]
-        for a in range(3):
-            F[i, a] = z[nc + 3 * r + a]
-        body[i] = gbody[r]
-        ins[i] = ginstr[r]
-    for i in range(tot):
-        keep[i] = F[i, 0] != 0.0 or F[i, 1] != 0.0 or F[i, 2] != 0.0
-    sel = np.flatnonzero(keep)
-    if ngp:
-        sel = sel[np.argsort(pts[sel], kind="mergesort")]
-    k = sel.shape[0]
-    f_pts = pts[sel]
-    f_org = F[sel]
-    f_owner = np.empty(k, np.int64)
-    f_instr = ins[sel]
-    nodes = np.empty(3 * k, np.int64)
-    nodal = np.empty((3 * k, 3))
-    instrument = np.zeros((n_instruments, 3))
-    for r in range(k):
-        i = sel[r]
-        f_owner[r] = np.searchsorted(owners, body[i])
-        p = pts[i]
-        for q in range(3):
-            nodes[3 * r + q] = corners[p, q]
-            for a in range(3):
-                nodal[3 * r + q, a] = weights[p, q] * F[i, a]
-        for a in range(3):
-            instrument[ins[i], a] -= F[i, a]
-    # the nodal load on distinct vertices, summed in the order of the points
-    verts = np.unique(nodes)
-    load = np.zeros((verts.shape[0], 3))
-    for r in range(3 * k):
-        s = np.searchsorted(verts, nodes[r])
-        for a in range(3):
-            load[s, a] += nodal[r, a]
-    return f_pts, f_org, f_owner, f_instr, verts, load, instrument
+    return cand, req, cgeom, un, m, held_contacts, deepest

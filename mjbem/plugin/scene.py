@@ -31,7 +31,7 @@ Organ keys (all but ``model`` optional):
 ``young_modulus``, ``poisson_ratio``, ``density``, ``stiffness``, ``damping``
     Material overrides (SI; see :class:`mjbem.organ.material.Material`); default: the model's preset.
 ``mask_scale``
-    The pressure mask's scale (default 0.02).
+    The pressure mask's scale (default :data:`mjbem.constants.DEFAULT_MASK_SCALE`, 0.02).
 ``coarse_vertices``, ``particle_density``
     Resolution of the physics mesh and particles (default: the model's stored mesh, 1).
 ``rgba``
@@ -47,6 +47,13 @@ the organs by one timestep (``mj_step1``, the organ coupling, ``mj_step2``). Use
 MuJoCo themselves call ``plugin.step()`` instead of ``mj_step``; the organ update needs the
 pose between the two halves of the step (to hand instruments with dofs their forces).
 
+Before each step the instruments' inputs are checked: a NaN or infinite ``data.mocap_pos``,
+``data.mocap_quat`` or ``data.ctrl`` of an instrument is a ValueError naming it (MuJoCo would
+carry it into the contact as no contact at all). An instrument asking an organ for more than the
+contact's small-deformation range (:data:`mjbem.plugin.detection.MAX_INDENTATION`) feels the
+capped indentation's force, is reported by :meth:`ScenePlugin.overdriven`, and warns once per
+episode of it (:class:`mjbem.plugin.coupling.OverdriveWarning`).
+
 ``mj_step2`` integrates with Euler whatever the model's integrator is, except the implicit
 ones; for an RK4 model (``mjINT_RK4``) the step is ``mj_step1`` (the pose and velocities), the
 organ coupling on that state (its ``xfrc_applied``), then a full ``mj_step``: MuJoCo's RK4
@@ -58,19 +65,24 @@ velocity stages run twice per step for RK4 models.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
+import warnings
 import weakref
 from pathlib import Path
 
 import numpy as np
 
+from mjbem.constants import DEFAULT_MASK_SCALE, TINY
 from mjbem.plugin.collision import INSTRUMENT_BIT, ORGAN_BIT, FlexSurface
-from mjbem.plugin.coupling import SUPPORTED_GEOMS, Instrument, OrganCoupling
+from mjbem.plugin.coupling import OrganCoupling
+from mjbem.plugin.geometry import check_contact_geom
+from mjbem.plugin.instruments import Instrument, InstrumentInputs
 
-__all__ = ["load_scene", "ScenePlugin", "OrganEntry", "InstrumentEntry", "parse_scene",
-           "ORGAN_PREFIX", "INSTRUMENT_PREFIX"]
+__all__ = ["load_scene", "spec_from_file", "ScenePlugin", "OrganEntry", "InstrumentEntry",
+           "parse_scene", "ORGAN_PREFIX", "INSTRUMENT_PREFIX"]
 
 ORGAN_PREFIX = "mjbem:organ:"
 INSTRUMENT_PREFIX = "mjbem:instrument:"
@@ -88,7 +100,7 @@ class OrganEntry:
     quat: tuple = (1.0, 0.0, 0.0, 0.0)
     instruments: tuple | None = None
     material: dict = dataclasses.field(default_factory=dict)
-    mask_scale: float = 0.02
+    mask_scale: float = DEFAULT_MASK_SCALE
     coarse_vertices: int | None = None
     particle_density: float = 1.0
     rgba: tuple = _DEFAULT_RGBA
@@ -243,7 +255,7 @@ def _rotation(quat):
 class _OrganHandle:
     """What the plugin keeps per organ."""
 
-    def __init__(self, entry, organ, coupling, flex, mesh_id, geom_id, sensors, rest_fine):
+    def __init__(self, entry, organ, coupling, flex, mesh_id, geom_id, sensors):
         self.entry = entry
         self.name = entry.name
         self.organ = organ
@@ -252,7 +264,6 @@ class _OrganHandle:
         self.mesh_id = mesh_id
         self.geom_id = geom_id
         self.sensors = sensors            # (total adr, {instrument: adr})
-        self.rest_fine = rest_fine
         self.render_version = {}          # version in the model's mesh (key None)
         self.uploaded = weakref.WeakKeyDictionary()   # GL context -> version uploaded to it
         self.uploaded_by_id = {}
@@ -291,6 +302,11 @@ class ScenePlugin:
         self.data = data
         self.organs = {h.name: h for h in handles}
         self.timings = {"mujoco": 0.0, "organs": 0.0}
+        seen = {}
+        for h in handles:
+            for ins in h.coupling.instruments:
+                seen.setdefault(ins.name, ins)
+        self._inputs = InstrumentInputs(model, list(seen.values()))
         for h in handles:
             self._sync_surface(h, force=True)
 
@@ -304,6 +320,7 @@ class ScenePlugin:
         dt = float(m.opt.timestep)
         for _ in range(int(nstep)):
             t0 = time.perf_counter()
+            self._inputs.check(d)          # a NaN pose or command is an error, not no contact
             mujoco.mj_step1(m, d)
             t1 = time.perf_counter()
             for h in self.organs.values():
@@ -324,7 +341,7 @@ class ScenePlugin:
         clock = time.perf_counter
         t0 = clock()
         # MuJoCo contacts of other bodies with the collision surface load the organ next step.
-        if d.ncon or h.coupling._external is not None:
+        if d.ncon or h.coupling.external_forces is not None:
             idx, forces = h.flex.contact_loads(m, d)
             h.coupling.set_external_forces(idx, forces)
         self._sync_surface(h)
@@ -388,6 +405,16 @@ class ScenePlugin:
             return f.sum(axis=0).copy()
         names = [ins.name for ins in h.coupling.instruments]
         return f[names.index(instrument)].copy()
+
+    def overdriven(self, organ: str, instrument: str | None = None) -> bool:
+        """Whether an instrument (or any) asked the organ for more than the contact's
+        small-deformation range at the last step (:attr:`OrganCoupling.overdriven`; its force
+        is then that of the capped indentation, :data:`mjbem.plugin.detection.MAX_INDENTATION`)."""
+        c = self.organs[organ].coupling
+        if instrument is None:
+            return bool(c.overdriven.any())
+        names = [ins.name for ins in c.instruments]
+        return bool(c.overdriven[names.index(instrument)])
 
     def surface(self, organ: str) -> np.ndarray:
         """(p, 3) current particle positions of an organ (m, world)."""
@@ -476,13 +503,52 @@ def _update_normals(model, mesh_id, vertices, cache=None) -> None:
     incidence, faces = S
     a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
     nrm = incidence @ np.cross(b - a, c - a)
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), TINY)
     model.mesh_normal[nadr : nadr + nnum] = nrm
 
 
 # --------------------------------------------------------------------------------------------
 # load_scene
 # --------------------------------------------------------------------------------------------
+
+#: MuJoCo warns on every ``<attach prefix="">`` (at parse and again at compile) that the model
+#: may not save to XML correctly. The scenes attach their instruments with an empty prefix on
+#: purpose (the instruments keep their own names: ``probe``, ``grasper_open``), and a loaded
+#: scene is never saved from that spec; so scene loads drop exactly this message.
+_EMPTY_PREFIX_WARNING = "Attaching a spec with an empty prefix"
+
+
+@contextlib.contextmanager
+def _no_empty_prefix_warning():
+    """MuJoCo's empty-prefix attach warning left out (its C warning handler and the Python
+    ``UserWarning`` of the compiler); every other warning passes as before."""
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
+
+    def handler(message):
+        if _EMPTY_PREFIX_WARNING in message:
+            return
+        if previous is not None:
+            previous(message)
+        else:                                   # MuJoCo's default handler prints it
+            print(f"WARNING: {message}\n", flush=True)
+
+    mujoco.set_mju_user_warning(handler)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=_EMPTY_PREFIX_WARNING)
+            yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def spec_from_file(path):
+    """``mujoco.MjSpec.from_file`` for a scene: without the empty-prefix attach warning."""
+    import mujoco
+
+    with _no_empty_prefix_warning():
+        return mujoco.MjSpec.from_file(str(path))
 
 
 def load_scene(path, *, organs: dict | None = None):
@@ -508,7 +574,7 @@ def load_scene(path, *, organs: dict | None = None):
         spec, base_dir = path, Path.cwd()
     else:
         path = Path(path)
-        spec = mujoco.MjSpec.from_file(str(path))
+        spec = spec_from_file(path)
         base_dir = path.resolve().parent
     entries, instrument_entries = parse_scene(spec)
     given = dict(organs or {})
@@ -523,7 +589,7 @@ def load_scene(path, *, organs: dict | None = None):
         root = spec.body(ins.body)
         if root is None:
             raise ValueError(f"instrument {name!r}: no body {ins.body!r} in the scene")
-        geoms = _subtree_geoms(root)
+        geoms = _subtree_geoms(root, name)
         instrument_geoms[name] = geoms
         for g in geoms:
             g.contype = (int(g.contype) & ~ORGAN_BIT) | INSTRUMENT_BIT
@@ -542,8 +608,8 @@ def load_scene(path, *, organs: dict | None = None):
         FlexSurface.add_to_spec(spec, f"mjbem_{e.name}_surface",
                                 np.asarray(coarse.vertices) @ R.T + pos, np.asarray(coarse.faces),
                                 rgba=e.rgba)
-        fine = getattr(organ.surfaces, "fine", None)
-        has_render = fine is not None and getattr(organ, "has_render_mesh", False)
+        has_render = organ.has_render_mesh
+        fine = organ.surfaces.fine if has_render else None
         body = spec.worldbody.add_body()
         body.name = f"mjbem_{e.name}"
         body.pos = list(pos)
@@ -577,7 +643,8 @@ def load_scene(path, *, organs: dict | None = None):
             s.datatype = mujoco.mjtDataType.mjDATATYPE_REAL
         built.append((e, organ, R, pos, names, has_render, n))
 
-    model = spec.compile()
+    with _no_empty_prefix_warning():
+        model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     handles = []
@@ -604,20 +671,22 @@ def load_scene(path, *, organs: dict | None = None):
         total = model.sensor_adr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, f"{e.name}_force")]
         per = {nm: int(model.sensor_adr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR,
                                                           f"{e.name}_{nm}_force")]) for nm in names}
-        handles.append(_OrganHandle(e, organ, coupling, flex, mesh_id, geom_id, (int(total), per),
-                                    None))
+        handles.append(_OrganHandle(e, organ, coupling, flex, mesh_id, geom_id, (int(total), per)))
     plugin = ScenePlugin(model, data, handles)
     return model, data, plugin
 
 
-def _subtree_geoms(root):
-    """Collidable primitive geoms in a spec body's subtree."""
+def _subtree_geoms(root, instrument):
+    """Collidable geoms in a spec body's subtree: the instrument's contact geoms. A collidable
+    geom the organ contact cannot handle (a mesh, a plane) is a ValueError naming it."""
     out = []
     stack = [root]
     while stack:
         b = stack.pop()
         for g in b.geoms:
-            if int(g.type) in SUPPORTED_GEOMS and (int(g.contype) or int(g.conaffinity)):
+            if int(g.contype) or int(g.conaffinity):
+                check_contact_geom(g.name or f"unnamed geom of body {b.name!r}", int(g.type),
+                                   instrument)
                 out.append(g)
         stack.extend(b.bodies)
     return out

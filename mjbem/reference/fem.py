@@ -44,8 +44,9 @@ The FEM (:func:`reference_displacement`)
 Limits
     Pure-displacement FEM is not defined at ``nu = 0.5`` (the Lame constant lambda is infinite)
     and locks as ``nu -> 0.5``; quadratic tetrahedra are accurate up to about ``nu = 0.49``. A
-    ``ValueError`` is raised for ``nu >= 0.4999``; a mixed (Taylor-Hood P2-P1) formulation would be
-    needed there (not implemented).
+    ``ValueError`` is raised for ``nu >= 0.4999``. The mixed Taylor-Hood P2-P1 solver for nu up to
+    0.5 is :func:`mjbem.reference.taylor_hood.solve_elasticity_mixed` (the organ reference,
+    :mod:`mjbem.reference.organ_patch`, uses it); this clamped benchmark stays displacement-only.
 
 Convergence (``python -m mjbem.reference.fem``): see :func:`convergence_study` and the table
 above :data:`DEFAULT_REFINEMENT`.
@@ -76,6 +77,7 @@ from functools import cached_property
 import numpy as np
 
 from mjbem._optional import require
+from mjbem.surfaces.refine import BISECT_SLACK, bisect, edges_of, mean_edge, split_faces
 from mjbem.surfaces.shapes import geodesic_sphere, organ_like, organ_map
 
 __all__ = [
@@ -126,8 +128,6 @@ _BASE_FREQUENCY = 8
 _CLAMP_EDGE_SIZE = 0.08
 #: Growth of the target edge length per unit distance from the clamp plane.
 _GRADING = 0.5
-#: A triangle is bisected while its longest edge exceeds this factor times the target length.
-_BISECT_SLACK = 1.4
 #: A point is on the clamp curve when |x - x_clamp| is below this fraction of the body size.
 _ON_CURVE_TOL = 1e-10
 #: Smallest acceptable 2 area / longest edge^2 of a FEM surface triangle (equilateral: 0.87).
@@ -251,7 +251,7 @@ class ClampPatchProblem:
         """
         if graded:
             unit, faces = geodesic_sphere(frequency)
-            h0 = _mean_edge(self.surface_map(unit), faces)
+            h0 = mean_edge(self.surface_map(unit), faces)
             vertices, faces, _ = _graded_mesh(self, frequency, BEM_CLAMP_EDGE_RATIO * h0,
                                               BEM_GRADING)
             return vertices, faces
@@ -371,58 +371,6 @@ class ClampPatchProblem:
 # --------------------------------------------------------------------------------------------
 
 
-def _edges_of(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unique edges ``(ne, 2)`` and, per face, the edge index of local edge k = (v_k, v_k+1)."""
-    local = np.stack([faces, np.roll(faces, -1, axis=1)], axis=-1)
-    edges, inverse = np.unique(np.sort(local, axis=-1).reshape(-1, 2), axis=0, return_inverse=True)
-    return edges, inverse.reshape(-1, 3)
-
-
-def _bisect(unit: np.ndarray, faces: np.ndarray, physical: np.ndarray, marked: np.ndarray):
-    """Conforming longest-edge bisection of the ``marked`` faces of a closed surface.
-
-    Every marked face has its longest edge split; a face with any split edge also has its
-    longest edge split (closure, iterated), and then is divided into 2, 3 or 4 triangles.
-    New vertices are edge midpoints on the unit sphere (the caller maps them to the surface).
-    Orientation is kept; angles stay bounded below by about half the initial minimum.
-
-    Returns the new ``unit`` and ``faces`` and the parent edge ``(k, 2)`` of each new vertex.
-    """
-    edges, face_edges = _edges_of(faces)
-    length = np.linalg.norm(physical[edges[:, 0]] - physical[edges[:, 1]], axis=1)
-    # Longest local edge of each face; ties broken by the global edge index (deterministic).
-    ranked = length[face_edges] * (1.0 + 1e-9 * face_edges / len(edges))
-    longest = np.argmax(ranked, axis=1)
-    rows = np.arange(len(faces))
-    split = np.zeros(len(edges), dtype=bool)
-    split[face_edges[marked, longest[marked]]] = True
-    while True:
-        need = split[face_edges].any(axis=1) & ~split[face_edges[rows, longest]]
-        if not need.any():
-            break
-        split[face_edges[need, longest[need]]] = True
-    new_vertex = np.full(len(edges), -1)
-    cut = np.flatnonzero(split)
-    new_vertex[cut] = len(unit) + np.arange(len(cut))
-    mid = unit[edges[cut, 0]] + unit[edges[cut, 1]]
-    unit = np.vstack([unit, mid / np.linalg.norm(mid, axis=1, keepdims=True)])
-    # Rotate each face so that its longest edge is (a, b); m, n, p split (a,b), (b,c), (c,a).
-    rot = (longest[:, None] + np.arange(3)) % 3
-    a, b, c = (faces[rows, rot[:, k]] for k in range(3))
-    m, n, p = (new_vertex[face_edges[rows, rot[:, k]]] for k in range(3))
-    sm, sn, sp = m >= 0, n >= 0, p >= 0
-
-    def tris(mask, *triples):
-        return [np.column_stack(t)[mask] for t in triples]
-
-    out = [faces[~sm]]
-    out += tris(sm & ~sn & ~sp, (a, m, c), (m, b, c))
-    out += tris(sm & sn & ~sp, (a, m, c), (m, b, n), (m, n, c))
-    out += tris(sm & ~sn & sp, (a, m, p), (p, m, c), (m, b, c))
-    out += tris(sm & sn & sp, (a, m, p), (p, m, c), (m, b, n), (m, n, c))
-    return unit, np.vstack(out), edges[cut]
-
-
 def _on_clamp_curve(problem: ClampPatchProblem, vertices: np.ndarray) -> np.ndarray:
     """Which points lie on the clamp plane (to round-off)."""
     return np.abs(vertices[:, 0] - problem.x_clamp) <= _ON_CURVE_TOL * problem.size
@@ -468,7 +416,7 @@ def _conform_to_clamp(problem: ClampPatchProblem, unit: np.ndarray, faces: np.nd
     """
     vertices = problem.surface_map(unit)
     g = _clamp_side(problem, vertices)
-    edges, _ = _edges_of(faces)
+    edges, _ = edges_of(faces)
     ga, gb = g[edges[:, 0]], g[edges[:, 1]]
     length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
     crossing = (ga * gb) < 0
@@ -500,34 +448,7 @@ def _conform_to_clamp(problem: ClampPatchProblem, unit: np.ndarray, faces: np.nd
     new_vertex = np.full(len(edges), -1)
     new_vertex[cut] = len(unit) + np.arange(len(cut))
     unit = np.vstack([unit, _project_to_clamp(problem, start)])
-    return unit, _split_faces(faces, new_vertex, problem.surface_map(unit))
-
-
-def _split_faces(faces, new_vertex_of_edge, vertices):
-    """Split faces with one or two split edges (``new_vertex_of_edge[e] >= 0``) conformingly."""
-    _, face_edges = _edges_of(faces)
-    mids = new_vertex_of_edge[face_edges]  # (f, 3): vertex on local edge k = (v_k, v_k+1)
-    count = (mids >= 0).sum(axis=1)
-    if np.any(count == 3):
-        raise RuntimeError("a triangle has all three edges crossing the clamp plane")
-    rows = np.arange(len(faces))
-    # Rotate so that local edge 0 is split (one split edge) or edges 0 and 2 are (two).
-    first = np.where(count == 1, np.argmax(mids >= 0, axis=1),
-                     (np.argmin(mids >= 0, axis=1) + 2) % 3)
-    rot = (first[:, None] + np.arange(3)) % 3
-    a, b, c = (faces[rows, rot[:, k]] for k in range(3))
-    m, p = mids[rows, rot[:, 0]], mids[rows, rot[:, 2]]
-    out = [faces[count == 0]]
-    one, two = count == 1, count == 2
-    out += [np.column_stack([a, m, c])[one], np.column_stack([m, b, c])[one]]
-    # Quad (m, b, c, p): cut along the shorter diagonal.
-    short_mc = (np.linalg.norm(vertices[m] - vertices[c], axis=1)
-                <= np.linalg.norm(vertices[b] - vertices[p], axis=1))
-    q1, q2 = two & short_mc, two & ~short_mc
-    out += [np.column_stack([a, m, p])[two]]
-    out += [np.column_stack([m, b, c])[q1], np.column_stack([m, c, p])[q1]]
-    out += [np.column_stack([m, b, p])[q2], np.column_stack([p, b, c])[q2]]
-    return np.vstack(out)
+    return unit, split_faces(faces, new_vertex, problem.surface_map(unit))
 
 
 def graded_surface(problem: ClampPatchProblem, refinement: int,
@@ -562,7 +483,7 @@ def _graded_mesh(problem: ClampPatchProblem, base_frequency: int, h_edge: float,
     as :func:`graded_surface`."""
     unit, faces = geodesic_sphere(base_frequency)
     vertices = problem.surface_map(unit)
-    h0 = _mean_edge(vertices, faces)
+    h0 = mean_edge(vertices, faces)
     x_clamp = problem.x_clamp
     unit, faces = _conform_to_clamp(problem, unit, faces)
     vertices = problem.surface_map(unit)
@@ -573,12 +494,12 @@ def _graded_mesh(problem: ClampPatchProblem, base_frequency: int, h_edge: float,
         distance = np.where(straddles, 0.0, np.abs(x - x_clamp).min(axis=1))
         target = np.minimum(h0, h_edge + grading * distance)
         longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
-        marked = longest > _BISECT_SLACK * target
+        marked = longest > BISECT_SLACK * target
         if not marked.any():
             break
         on_curve = _on_clamp_curve(problem, vertices)
         n_old = len(unit)
-        unit, faces, parents = _bisect(unit, faces, vertices, marked)
+        unit, faces, parents = bisect(unit, faces, vertices, marked)
         new_on_curve = on_curve[parents].all(axis=1)
         if new_on_curve.any():
             idx = n_old + np.flatnonzero(new_on_curve)
@@ -604,18 +525,13 @@ def _check_surface(vertices, faces):
     if volume <= 0:
         raise RuntimeError("FEM surface is inward oriented")
     # Adjacent triangles must not fold over (their normals would point apart).
-    edges, face_edges = _edges_of(faces)
+    edges, face_edges = edges_of(faces)
     order = np.argsort(face_edges.ravel(), kind="stable")
     pairs = order.reshape(-1, 2) // 3
     unit_normal = normal / area2[:, None]
     cos = np.einsum("ij,ij->i", unit_normal[pairs[:, 0]], unit_normal[pairs[:, 1]])
     if not cos.min() > 0.0:
         raise RuntimeError(f"FEM surface folds over (dihedral cosine {cos.min():.3g})")
-
-
-def _mean_edge(vertices, faces) -> float:
-    e = vertices[faces] - vertices[np.roll(faces, 1, axis=1)]
-    return float(np.linalg.norm(e, axis=-1).mean())
 
 
 def _tet_mesh(problem: ClampPatchProblem, refinement: int, base_frequency: int | None = None):
@@ -625,7 +541,7 @@ def _tet_mesh(problem: ClampPatchProblem, refinement: int, base_frequency: int |
 
     base_frequency = _BASE_FREQUENCY if base_frequency is None else int(base_frequency)
     vertices, faces, unit = graded_surface(problem, refinement, base_frequency)
-    h0 = _mean_edge(*problem.surface(base_frequency))
+    h0 = mean_edge(*problem.surface(base_frequency))
     tg = tetgen.TetGen(vertices, faces.astype(np.int32))
     nodes, tets, *_ = tg.tetrahedralize(
         quality=True,
@@ -879,8 +795,8 @@ def _check_material(young_modulus: float | None, poisson_ratio: float) -> None:
         raise ValueError(
             f"poisson_ratio={poisson_ratio} >= {NU_MAX}: the pure-displacement FEM reference is "
             "undefined at nu = 0.5 (the Lame constant lambda = E nu / ((1 + nu)(1 - 2 nu)) is "
-            "infinite) and locks close to it; a mixed u-p (Taylor-Hood P2-P1) formulation would "
-            "be needed (not implemented)"
+            "infinite) and locks close to it; the mixed u-p solver for nu up to 0.5 is "
+            "mjbem.reference.taylor_hood.solve_elasticity_mixed"
         )
 
 
@@ -1183,7 +1099,7 @@ def _cache_key(problem: ClampPatchProblem, poisson_ratio: float, refinement: int
         float(p["clamp_fraction"]), float(p["width_fraction"]), float(p["p0"]),
         [float(v) for v in p["direction"]], float(problem.x_clamp),
         [float(v) for v in problem.centre], float(poisson_ratio), int(refinement),
-        base_frequency, _CLAMP_EDGE_SIZE, _GRADING, _BISECT_SLACK, _INTERIOR_SIZE,
+        base_frequency, _CLAMP_EDGE_SIZE, _GRADING, BISECT_SLACK, _INTERIOR_SIZE,
         _MIN_JACOBIAN_RATIO, _TETGEN_MINRATIO,
         _TETGEN_MINDIHEDRAL,
         _INTORDER_VOLUME, _INTORDER_TRACTION,

@@ -22,7 +22,7 @@ A method with linear triangles turns the traction into nodal forces with
 :meth:`OrganPatchProblem.nodal_forces` (consistent load, ``f_i = int t phi_i dA``).
 
 The FEM reference (:func:`reference_displacement`)
-    * Surface: the fine model surface remeshed isotropically (:func:`mjbem.surfaces.build.remesh`,
+    * Surface: the fine model surface remeshed isotropically (:func:`mjbem.surfaces.remesh.remesh`,
       1000 vertices at the default level), then graded towards the held-region boundary (the
       rule's boundary on the fine surface): triangles are bisected (longest edge, conforming)
       down to ``h0 / 2**depth`` there, growing by 0.5 per unit distance; new vertices are
@@ -190,11 +190,11 @@ class OrganPatchProblem:
 
     @cached_property
     def _frame(self) -> tuple[np.ndarray, np.ndarray]:
-        from mjbem.surfaces.build import _vertex_normals
+        from mjbem.surfaces.quality import vertex_normals
 
         v, f = self.fine_surface()
         k = int(np.argmin(np.linalg.norm(v - np.asarray(LOAD_TARGETS[self.organ]), axis=1)))
-        n = _vertex_normals(v, f)[k]
+        n = vertex_normals(v, f)[k]
         n = n / np.linalg.norm(n)
         s = np.cross(n, [1.0, 0.0, 0.0])
         if np.linalg.norm(s) < 0.3:
@@ -268,7 +268,7 @@ DEFAULT_LEVEL = 2
 QUICK_LEVEL = 0
 
 #: FEM surface of each level: ``(uniform vertex count, grading depth)``. The fine model surface is
-#: remeshed isotropically (:func:`mjbem.surfaces.build.remesh`) to the vertex count, then its triangles
+#: remeshed isotropically (:func:`mjbem.surfaces.remesh.remesh`) to the vertex count, then its triangles
 #: within reach of the held-region boundary are bisected ``depth`` times (edges down to
 #: ``h0 / 2**depth`` there, growing by :data:`_GRADING` per unit distance from it).
 LEVELS = {0: (600, 0), 1: (1000, 0), 2: (1000, 1), 3: (1000, 2), 4: (1500, 3)}
@@ -288,18 +288,13 @@ _INTERIOR_SIZE = 1.5
 _METHOD_VERSION = "organ-fem-p2-1"
 
 
-def _mean_edge(vertices, faces) -> float:
-    e = vertices[faces] - vertices[np.roll(faces, 1, axis=1)]
-    return float(np.linalg.norm(e, axis=-1).mean())
-
-
 def _held_boundary_points(problem: OrganPatchProblem) -> np.ndarray:
     """Points on the held-region boundary of the fine surface, ``(k, 3)`` (m): midpoints of
     fine edges whose two vertices the rule classifies differently."""
-    from mjbem.surfaces.build import _vertex_normals
+    from mjbem.surfaces.quality import vertex_normals
 
     v, f = problem.fine_surface()
-    n = _vertex_normals(v, f)
+    n = vertex_normals(v, f)
     n = n / np.linalg.norm(n, axis=1, keepdims=True)
     held = problem.held(v, n)
     edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1),
@@ -322,16 +317,17 @@ def fem_surface(problem: OrganPatchProblem, level: int):
     """
     from scipy.spatial import cKDTree
 
-    from mjbem.surfaces.conform import bisect_toward
-    from mjbem.surfaces.build import _Projector, remesh
+    from mjbem.surfaces.refine import bisect_toward, mean_edge
+    from mjbem.surfaces.projector import Projector
+    from mjbem.surfaces.remesh import remesh
 
     n_uniform, depth = LEVELS[int(level)]
     fine_v, fine_f = problem.fine_surface()
     v, f = remesh(fine_v, fine_f, n_uniform)
-    h0 = _mean_edge(v, f)
+    h0 = mean_edge(v, f)
     if depth == 0:
         return v, f, h0
-    projector = _Projector(fine_v, fine_f)
+    projector = Projector(fine_v, fine_f)
     tree = cKDTree(_held_boundary_points(problem))
     h_edge = h0 / 2.0**depth
     for _ in range(8 * depth):
@@ -347,7 +343,7 @@ def _fem_mesh(problem: OrganPatchProblem, level: int):
     mid-edge nodes of boundary edges are projected onto the fine surface."""
     from mjbem.reference import fem as fr
     from mjbem._optional import require
-    from mjbem.surfaces.build import _Projector
+    from mjbem.surfaces.projector import Projector
 
     tetgen = require("tetgen", "fem")
     skfem = require("skfem", "fem")
@@ -370,7 +366,7 @@ def _fem_mesh(problem: OrganPatchProblem, level: int):
     edge = dofs[dofs >= nv] - nv
     a, b = mesh1.edges[:, edge]
     fine_v, fine_f = problem.fine_surface()
-    mid = _Projector(fine_v, fine_f).project(0.5 * (mesh1.p[:, a] + mesh1.p[:, b]).T)[0]
+    mid = Projector(fine_v, fine_f).project(0.5 * (mesh1.p[:, a] + mesh1.p[:, b]).T)[0]
     doflocs = mesh2.doflocs.copy()
     doflocs[:, nv + edge] = mid.T
     mesh = fr._untangle(skfem, mesh2, mesh1, doflocs, nv + edge)
@@ -384,13 +380,13 @@ def _held_rule_on_nodes(problem: OrganPatchProblem, mesh, mesh1):
     boundary nodes of ``mesh`` with the fine surface's (interpolated vertex) normals there."""
     from scipy.spatial import cKDTree
 
-    from mjbem.surfaces.build import _Projector
+    from mjbem.surfaces.projector import Projector
 
     boundary = mesh1.boundary_facets()
     nodes = np.unique(mesh.dofs.get_facet_dofs(boundary).flatten())
     x = mesh.doflocs[:, nodes].T
     fine_v, fine_f = problem.fine_surface()
-    _, normals = _Projector(fine_v, fine_f).project(x)
+    _, normals = Projector(fine_v, fine_f).project(x)
     flags = problem.held(x, normals)
     tree = cKDTree(x)
     scale = float(np.ptp(x, axis=0).max())
@@ -463,14 +459,14 @@ def _checked_level(level) -> int:
 def _cache_key(problem: OrganPatchProblem, nu: float, level: int) -> str:
     from mjbem.bem import cache
 
-    from mjbem.reference.fem import _BISECT_SLACK   # the graded bisection's (bisect_toward)
+    from mjbem.surfaces.refine import BISECT_SLACK   # the graded bisection's (bisect_toward)
 
     vertices, faces = problem.fine_surface()
     digest = cache.cache_key(
         "organ-fem-reference", _METHOD_VERSION, problem.organ, float(problem.width),
         float(problem.p0), [float(c) for c in LOAD_TARGETS[problem.organ]], vertices,
         faces, repr(problem.rule), float(nu), int(level), repr(LEVELS[level]),
-        MIXED_FROM_NU, _GRADING, _BISECT_SLACK, _TETGEN_MINRATIO, _TETGEN_MINDIHEDRAL,
+        MIXED_FROM_NU, _GRADING, BISECT_SLACK, _TETGEN_MINRATIO, _TETGEN_MINDIHEDRAL,
         _INTERIOR_SIZE)
     return f"organfem-{digest}"
 

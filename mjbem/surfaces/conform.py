@@ -9,14 +9,15 @@ union of triangles) and *grades* it towards the boundary, as the FEM reference's
 (:mod:`mjbem.reference.organ_patch`) and as :func:`mjbem.reference.fem._graded_mesh` does for the clamped
 benchmark.
 
-The held region's level set
+The held region's level set (:func:`mjbem.surfaces.held.level_set`)
     ``phi(x, n) = min over regions of max(g(x), c (min_cos - n . N))``: negative inside, with
     ``g`` the region's signed geometric distance (ball ``|x - c| - r``; slab ``|s| - w``;
     halfspace ``-s``; ``all``: ``-inf``) and the normal condition (if any) scaled by a length
     ``c`` (only its sign matters for the boundary). ``phi < 0`` exactly where
-    :func:`mjbem.surfaces.held.held_points` holds the point. The normal ``n`` of a point is that of the
-    fine surface at its closest point (interpolated vertex normals, :class:`mjbem.surfaces.build._Projector`),
-    which is how the FEM reference decides its held nodes
+    :func:`mjbem.surfaces.held.held_points` holds the point. The normal ``n`` of a point is that
+    of the fine surface at its closest point (interpolated vertex normals,
+    :class:`mjbem.surfaces.projector.Projector`), which is how the FEM reference decides its held
+    nodes
     (:func:`mjbem.reference.organ_patch._held_rule_on_nodes`).
 
 The mesh (:func:`conforming_mesh`)
@@ -25,10 +26,10 @@ The mesh (:func:`conforming_mesh`)
        sign of ``phi`` with the fine normals). An endpoint within a quarter of the edge of the
        crossing is moved onto it (the nearer one; never all three corners of a triangle onto the
        curve); the edges that still cross are split at the crossing (their triangles into two or
-       three, :func:`mjbem.reference.fem._split_faces`). Vertices so placed are *on the curve*.
+       three, :func:`mjbem.surfaces.refine.split_faces`). Vertices so placed are *on the curve*.
     2. Grade (only with ``edge_ratio < 1 / 1.4``; the default :data:`EDGE_RATIO` = 1 does not,
        see there why): triangles whose longest edge exceeds ``slack * min(h0, h_c + grading d)`` are
-       bisected (conforming longest-edge bisection, :func:`mjbem.reference.fem._bisect`), ``d``
+       bisected (conforming longest-edge bisection, :func:`mjbem.surfaces.refine.bisect`), ``d``
        the distance of the triangle from the boundary, ``h_c = edge_ratio h0`` and ``h0`` the
        base mesh's mean edge; new vertices are edge midpoints projected onto the fine surface,
        and each round is followed by step 1 (which puts the midpoints of curve edges back on the
@@ -39,7 +40,7 @@ The mesh (:func:`conforming_mesh`)
        improves them, the two triangles are nearly coplanar and conformity is kept.
     3. Held: the vertices on the curve and those with ``phi < 0``.
 
-The base mesh is the fine surface remeshed isotropically (:func:`mjbem.surfaces.build.remesh`) with
+The base mesh is the fine surface remeshed isotropically (:func:`mjbem.surfaces.remesh.remesh`) with
 fewer vertices; with ``n_target`` its count is chosen (a few secant steps) so that the result has
 about ``n_target`` vertices.
 """
@@ -48,7 +49,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from mjbem.reference.fem import _BISECT_SLACK  # the bisection rule shared with _bisect's users
+from mjbem.constants import TINY
+from mjbem.surfaces.held import level_set
+from mjbem.surfaces.projector import Projector
+from mjbem.surfaces.refine import BISECT_SLACK, bisect_toward, edges_of, mean_edge, split_faces
+from mjbem.surfaces.remesh import remesh
 
 __all__ = ["level_set", "conforming_mesh", "EDGE_RATIO", "GRADING", "MIN_ANGLE_DEG"]
 
@@ -86,64 +91,11 @@ _COUNT_STEPS = 5
 _MIN_BASE_FRACTION = 0.25
 
 
-# --------------------------------------------------------------------------------------------
-# the level set of a geometric rule
-# --------------------------------------------------------------------------------------------
-
-
-def level_set(points, normals, rule, normal_scale: float = 1.0) -> np.ndarray:
-    """Signed level set of a held-region rule: negative inside (held), positive outside.
-
-    Parameters
-    ----------
-    points : (m, 3) float
-        Surface points (m).
-    normals : (m, 3) float
-        Their outward unit normals.
-    rule : list of dict
-        As :func:`mjbem.surfaces.held.held_points` (union of regions, each optionally with a ``normal``
-        and ``min_cos``).
-    normal_scale : float
-        Length (m) that multiplies a normal condition's ``min_cos - n . N`` (only the sign, and
-        so the boundary, is independent of it).
-
-    Returns
-    -------
-    (m,) float
-        ``phi`` (m); ``phi < 0`` exactly where :func:`mjbem.surfaces.held.held_points` is True.
-    """
-    v = np.asarray(points, dtype=float)
-    n = np.asarray(normals, dtype=float)
-    if v.ndim != 2 or v.shape[1] != 3 or n.shape != v.shape:
-        raise ValueError(f"points and normals must both be (m, 3); got {v.shape} and {n.shape}")
-    phi = np.full(len(v), np.inf)
-    for region in rule:
-        kind = region.get("kind")
-        if kind == "ball":
-            g = np.linalg.norm(v - np.asarray(region["centre"], dtype=float), axis=1) - region["radius"]
-        elif kind in ("slab", "halfspace"):
-            d = np.asarray(region["direction"], dtype=float)
-            s = (v - np.asarray(region["point"], dtype=float)) @ (d / np.linalg.norm(d))
-            g = np.abs(s) - region["half_width"] if kind == "slab" else -s
-        elif kind == "all":
-            g = np.full(len(v), -np.inf)
-        else:
-            raise ValueError(f"unknown fixed-region kind {kind!r} (ball, slab, halfspace, all)")
-        if "normal" in region:
-            axis = np.asarray(region["normal"], dtype=float)
-            c = n @ (axis / np.linalg.norm(axis))
-            g = np.maximum(g, normal_scale * (float(region.get("min_cos", 0.0)) - c))
-        phi = np.minimum(phi, g)
-    return phi
-
-
 class _Field:
     """The rule's held/free side of points near the fine surface, with the fine normals."""
 
     def __init__(self, fine_vertices, fine_faces, rule):
-        from mjbem.surfaces.build import _Projector
-
-        self.projector = _Projector(np.asarray(fine_vertices, float), np.asarray(fine_faces, np.int64))
+        self.projector = Projector(np.asarray(fine_vertices, float), np.asarray(fine_faces, np.int64))
         self.rule = rule
 
     def project(self, points):
@@ -179,12 +131,10 @@ def _sides(field, vertices, on_curve):
     return s
 
 
-def _conform(field, vertices, faces, on_curve, snap: bool = True):
+def _conform(field, vertices, faces, on_curve):
     """One conforming pass (step 1 of the module docstring): ``(vertices, faces, on_curve)``
     with no edge whose endpoints lie strictly on opposite sides."""
-    from mjbem.reference import fem as fr
-
-    edges, _ = fr._edges_of(faces)
+    edges, _ = edges_of(faces)
     s = _sides(field, vertices, on_curve)
     crossing = np.flatnonzero(s[edges[:, 0]] * s[edges[:, 1]] < 0)
     if len(crossing) == 0:
@@ -193,21 +143,20 @@ def _conform(field, vertices, faces, on_curve, snap: bool = True):
     t = field.crossing(vertices[a], vertices[b])
     point = field.project(vertices[a] + t[:, None] * (vertices[b] - vertices[a]))[0]
     vertices, on_curve = vertices.copy(), on_curve.copy()
-    if snap:
-        # Candidate moves: the nearer endpoint, when within a quarter of the edge; per vertex the
-        # closest crossing wins.
-        gap = np.minimum(t, 1.0 - t)
-        mover = np.where(t <= 0.5, a, b)
-        ok = np.flatnonzero(gap < _SNAP_FRACTION)
-        order = ok[np.argsort(gap[ok], kind="stable")]
-        target = np.full(len(vertices), -1)
-        for k in order[::-1]:  # closest last: it overwrites
-            target[mover[k]] = k
-        chosen = target >= 0
-        idx = _acceptable_moves(vertices, faces, np.flatnonzero(chosen), point[target[chosen]])
-        vertices[idx] = point[target[idx]]
-        on_curve[idx] = True
-        s[idx] = 0
+    # Candidate moves: the nearer endpoint, when within a quarter of the edge; per vertex the
+    # closest crossing wins.
+    gap = np.minimum(t, 1.0 - t)
+    mover = np.where(t <= 0.5, a, b)
+    ok = np.flatnonzero(gap < _SNAP_FRACTION)
+    order = ok[np.argsort(gap[ok], kind="stable")]
+    target = np.full(len(vertices), -1)
+    for k in order[::-1]:  # closest last: it overwrites
+        target[mover[k]] = k
+    chosen = target >= 0
+    idx = _acceptable_moves(vertices, faces, np.flatnonzero(chosen), point[target[chosen]])
+    vertices[idx] = point[target[idx]]
+    on_curve[idx] = True
+    s[idx] = 0
     # Split the edges that still cross (their endpoints did not move, so t still holds).
     still = (s[a] * s[b]) < 0
     if not still.any():
@@ -216,7 +165,7 @@ def _conform(field, vertices, faces, on_curve, snap: bool = True):
     new_vertex[crossing[still]] = len(vertices) + np.arange(int(still.sum()))
     vertices = np.vstack([vertices, point[still]])
     on_curve = np.concatenate([on_curve, np.ones(int(still.sum()), dtype=bool)])
-    faces = fr._split_faces(faces, new_vertex, vertices)
+    faces = split_faces(faces, new_vertex, vertices)
     return vertices, _improve_by_flips(vertices, faces, _sides(field, vertices, on_curve)), on_curve
 
 
@@ -224,13 +173,13 @@ def _face_quality(vertices, faces):
     """Smallest angle (degrees) and unit normal of each face."""
     tri = vertices[faces]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), TINY)
     worst = np.full(len(faces), 180.0)
     for k in range(3):
         u = tri[:, (k + 1) % 3] - tri[:, k]
         w = tri[:, (k + 2) % 3] - tri[:, k]
         cos = np.einsum("ij,ij->i", u, w) / np.maximum(
-            np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1), 1e-300)
+            np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1), TINY)
         worst = np.minimum(worst, np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
     return worst, normal
 
@@ -268,14 +217,14 @@ def _tri_min_angle(p, q, r) -> float:
     worst = 180.0
     for a, b, c in ((p, q, r), (q, r, p), (r, p, q)):
         u, w = b - a, c - a
-        cos = float(u @ w) / max(float(np.linalg.norm(u) * np.linalg.norm(w)), 1e-300)
+        cos = float(u @ w) / max(float(np.linalg.norm(u) * np.linalg.norm(w)), TINY)
         worst = min(worst, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
     return worst
 
 
 def _unit_normal(p, q, r) -> np.ndarray:
     n = np.cross(q - p, r - p)
-    return n / max(float(np.linalg.norm(n)), 1e-300)
+    return n / max(float(np.linalg.norm(n)), TINY)
 
 
 def _improve_by_flips(vertices, faces, sides, max_angle_deg: float = _FLIP_BELOW_DEG,
@@ -340,20 +289,13 @@ def _improve_by_flips(vertices, faces, sides, max_angle_deg: float = _FLIP_BELOW
 def _boundary_samples(field, fine_vertices, fine_faces):
     """Points on the held-region boundary of the fine surface, ``(k, 3)``: crossings of the fine
     edges whose vertices lie on opposite sides (for distances to the boundary)."""
-    from mjbem.reference import fem as fr
-
     fv = np.asarray(fine_vertices, float)
-    edges, _ = fr._edges_of(np.asarray(fine_faces, np.int64))
+    edges, _ = edges_of(np.asarray(fine_faces, np.int64))
     inside = field.inside(fv)
     mixed = edges[inside[edges[:, 0]] != inside[edges[:, 1]]]
     if len(mixed) == 0:
         return np.empty((0, 3))
     return 0.5 * (fv[mixed[:, 0]] + fv[mixed[:, 1]])
-
-
-def _mean_edge(vertices, faces) -> float:
-    e = vertices[faces] - vertices[np.roll(faces, 1, axis=1)]
-    return float(np.linalg.norm(e, axis=-1).mean())
 
 
 def _graded(field, vertices, faces, samples, h0, edge_ratio, grading):
@@ -363,7 +305,7 @@ def _graded(field, vertices, faces, samples, h0, edge_ratio, grading):
 
     on_curve = np.zeros(len(vertices), dtype=bool)
     vertices, faces, on_curve = _conform(field, vertices, faces, on_curve)
-    if len(samples) == 0 or edge_ratio >= 1.0 / _BISECT_SLACK:
+    if len(samples) == 0 or edge_ratio >= 1.0 / BISECT_SLACK:
         return vertices, faces, on_curve
     h_curve = edge_ratio * h0
     for _ in range(64):
@@ -377,46 +319,6 @@ def _graded(field, vertices, faces, samples, h0, edge_ratio, grading):
         on_curve = np.concatenate([on_curve, np.zeros(len(vertices) - n_old, dtype=bool)])
         vertices, faces, on_curve = _conform(field, vertices, faces, on_curve)
     return vertices, faces, on_curve
-
-
-def bisect_toward(vertices, faces, tree, h_far, h_near, grading, project):
-    """One round of conforming longest-edge bisection towards a set of points.
-
-    A triangle is bisected where its longest edge exceeds ``_BISECT_SLACK`` times the target
-    size ``min(h_far, h_near + grading * d)``, ``d`` the distance from its centroid (less half
-    its longest edge) to the nearest point of ``tree``; new vertices are the edge midpoints
-    mapped by ``project`` (onto the true surface).
-
-    Parameters
-    ----------
-    vertices : (n, 3) float
-    faces : (f, 3) int
-    tree : scipy.spatial.cKDTree
-        The points to refine towards (m).
-    h_far, h_near : float
-        Target edge far from and at the points (m).
-    grading : float
-        Growth of the target edge per unit distance.
-    project : callable
-        ``project(points (k, 3)) -> (k, 3)``.
-
-    Returns
-    -------
-    (vertices, faces) or None
-        The refined mesh (old vertices first), or None when no triangle needs bisecting.
-    """
-    from mjbem.reference import fem as fr
-
-    tri = vertices[faces]
-    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
-    distance = np.maximum(tree.query(tri.mean(axis=1))[0] - 0.5 * longest, 0.0)
-    marked = longest > _BISECT_SLACK * np.minimum(h_far, h_near + grading * distance)
-    if not marked.any():
-        return None
-    n_old = len(vertices)
-    _, faces, parents = fr._bisect(vertices, faces, vertices, marked)
-    mid = 0.5 * (vertices[parents[:, 0]] + vertices[parents[:, 1]])
-    return np.vstack([vertices[:n_old], project(mid)]), faces
 
 
 def _min_angle_deg(vertices, faces) -> float:
@@ -450,7 +352,7 @@ def conforming_mesh(coarse_vertices, coarse_faces, fine_vertices, fine_faces, ru
         The held-region rule (:func:`mjbem.surfaces.held.held_points`).
     n_target : int, optional
         Wanted vertex count of the result: the base mesh is then remeshed from the fine surface
-        (:func:`mjbem.surfaces.build.remesh`) with the count that gives about ``n_target`` vertices
+        (:func:`mjbem.surfaces.remesh.remesh`) with the count that gives about ``n_target`` vertices
         (within ~8 %), and ``coarse_vertices`` only seeds the first guess.
     edge_ratio : float
         Edge length on the boundary as a fraction of ``h0`` (1 or more: conforming only).
@@ -474,7 +376,6 @@ def conforming_mesh(coarse_vertices, coarse_faces, fine_vertices, fine_faces, ru
         Bad arguments, or a result with a triangle sharper than ``min_angle_deg``.
     """
     from mjbem.surfaces.meshcheck import check_surface
-    from mjbem.surfaces.build import remesh
 
     cv, cf = check_surface(coarse_vertices, coarse_faces)
     fv, ff = check_surface(fine_vertices, fine_faces)
@@ -487,7 +388,7 @@ def conforming_mesh(coarse_vertices, coarse_faces, fine_vertices, fine_faces, ru
 
     def build(base_v, base_f, ratio=edge_ratio):
         base_v = field.project(base_v)[0]
-        h0 = _mean_edge(base_v, base_f)
+        h0 = mean_edge(base_v, base_f)
         return _graded(field, base_v, base_f, samples, h0, ratio, grading)
 
     if n_target is None:
@@ -496,7 +397,7 @@ def conforming_mesh(coarse_vertices, coarse_faces, fine_vertices, fine_faces, ru
         n_target = int(n_target)
         if n_target < 20:
             raise ValueError(f"n_target must be at least 20, got {n_target}")
-        graded = edge_ratio < 1.0 / _BISECT_SLACK
+        graded = edge_ratio < 1.0 / BISECT_SLACK
         n_base = int((0.4 if graded else 0.95) * n_target)
         tried = {}
         ratio = edge_ratio

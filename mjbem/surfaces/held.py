@@ -1,14 +1,16 @@
 """Held regions: where an organ is attached (ligaments, a support), as geometric rules.
 
 A rule is a list of regions (their union); :func:`held_points` evaluates it on surface points
-with their outward normals, :func:`fixed_vertices` on a mesh's vertices.
+with their outward normals, :func:`fixed_vertices` on a mesh's vertices, both as the sign of the
+rule's signed level set (:func:`level_set`, which the conforming meshes of
+:mod:`mjbem.surfaces.conform` follow).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["fixed_vertices", "held_points"]
+__all__ = ["fixed_vertices", "held_points", "level_set"]
 
 
 def fixed_vertices(vertices, faces, rule) -> np.ndarray:
@@ -28,11 +30,11 @@ def fixed_vertices(vertices, faces, rule) -> np.ndarray:
     (n,) bool
         True on held vertices.
     """
-    from mjbem.surfaces.build import _vertex_normals
+    from mjbem.surfaces.quality import vertex_normals
 
     v = np.asarray(vertices, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
-    return held_points(v, _vertex_normals(v, f), rule)
+    return held_points(v, vertex_normals(v, f), rule)
 
 
 def held_points(points, normals, rule) -> np.ndarray:
@@ -60,25 +62,50 @@ def held_points(points, normals, rule) -> np.ndarray:
     (m,) bool
         True on held points.
     """
+    return level_set(points, normals, rule) < 0.0
+
+
+def level_set(points, normals, rule, normal_scale: float = 1.0) -> np.ndarray:
+    """Signed level set of a held-region rule: negative inside (held), positive outside.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        Surface points (m).
+    normals : (m, 3) float
+        Their outward unit normals.
+    rule : list of dict
+        As :func:`held_points` (union of regions, each optionally with a ``normal``
+        and ``min_cos``).
+    normal_scale : float
+        Length (m) that multiplies a normal condition's ``min_cos - n . N`` (only the sign, and
+        so the boundary, is independent of it).
+
+    Returns
+    -------
+    (m,) float
+        ``phi`` (m); ``phi < 0`` exactly where :func:`held_points` is True.
+    """
     v = np.asarray(points, dtype=float)
-    normals = np.asarray(normals, dtype=float)
-    if v.ndim != 2 or v.shape[1] != 3 or normals.shape != v.shape:
-        raise ValueError(f"points and normals must both be (m, 3); got {v.shape} and {normals.shape}")
-    held = np.zeros(v.shape[0], dtype=bool)
+    n = np.asarray(normals, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 3 or n.shape != v.shape:
+        raise ValueError(f"points and normals must both be (m, 3); got {v.shape} and {n.shape}")
+    phi = np.full(len(v), np.inf)
     for region in rule:
         kind = region.get("kind")
         if kind == "ball":
-            inside = np.linalg.norm(v - np.asarray(region["centre"]), axis=1) < region["radius"]
+            g = np.linalg.norm(v - np.asarray(region["centre"], dtype=float), axis=1) - region["radius"]
         elif kind in ("slab", "halfspace"):
             d = np.asarray(region["direction"], dtype=float)
-            s = (v - np.asarray(region["point"])) @ (d / np.linalg.norm(d))
-            inside = np.abs(s) < region["half_width"] if kind == "slab" else s > 0.0
+            s = (v - np.asarray(region["point"], dtype=float)) @ (d / np.linalg.norm(d))
+            g = np.abs(s) - region["half_width"] if kind == "slab" else -s
         elif kind == "all":
-            inside = np.ones(v.shape[0], dtype=bool)
+            g = np.full(len(v), -np.inf)
         else:
             raise ValueError(f"unknown fixed-region kind {kind!r} (ball, slab, halfspace, all)")
         if "normal" in region:
-            n = np.asarray(region["normal"], dtype=float)
-            inside &= normals @ (n / np.linalg.norm(n)) > float(region.get("min_cos", 0.0))
-        held |= inside
-    return held
+            axis = np.asarray(region["normal"], dtype=float)
+            c = n @ (axis / np.linalg.norm(axis))
+            g = np.maximum(g, normal_scale * (float(region.get("min_cos", 0.0)) - c))
+        phi = np.minimum(phi, g)
+    return phi

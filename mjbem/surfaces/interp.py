@@ -54,6 +54,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from mjbem.constants import TINY
+
 __all__ = [
     "barycentric_map",
     "kernel_map",
@@ -200,7 +202,7 @@ def barycentric_map(coarse_faces, particle_faces, particle_bary, n_coarse: int) 
 
 
 def _unit(v):
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), TINY)
 
 
 def _candidates(particles, render, count, particle_normals, render_normals):

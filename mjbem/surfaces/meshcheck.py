@@ -11,11 +11,12 @@ All checks are vectorized (one sort of the half-edges, sparse connected componen
 
 from __future__ import annotations
 
-import numbers
-
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+
+from mjbem.checks import check_material  # re-exported: the material check beside the mesh checks
+from mjbem.constants import NU_MAX, NU_MIN  # re-exported
 
 __all__ = [
     "AREA_RTOL",
@@ -43,11 +44,6 @@ MIN_FACES = 4
 
 #: How many offending indices a message lists.
 MAX_LISTED = 5
-
-#: Bounds of the Poisson ratio: ``nu`` in ``(NU_MIN, NU_MAX]``. 0.5 (incompressible) is fine for
-#: a BEM (no volumetric locking); below -1 the material is not stable.
-NU_MIN = -1.0
-NU_MAX = 0.5
 
 
 def _listed(indices) -> str:
@@ -109,40 +105,6 @@ def as_points(name: str, array, shape_tail: tuple[int, ...] = (3,)) -> np.ndarra
             f"{_plural(bad.size, 'row')} of {arr.shape[0]}; first rows {_listed(bad)}"
         )
     return arr
-
-
-def _real_scalar(name: str, value) -> float:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Real, np.ndarray)):
-        raise ValueError(f"{name} must be a real number; got {value!r} ({type(value).__name__})")
-    if isinstance(value, np.ndarray):
-        if value.shape != () or not np.issubdtype(value.dtype, np.number) or np.iscomplexobj(value):
-            raise ValueError(f"{name} must be a real scalar; got an array of shape {value.shape}")
-    return float(value)
-
-
-def check_material(young_modulus, poisson_ratio) -> tuple[float, float]:
-    """Check isotropic linear-elastic constants.
-
-    Parameters
-    ----------
-    young_modulus : float
-        Young's modulus ``E`` (Pa), finite and > 0 (soft organs: ~1e4-1e6 Pa).
-    poisson_ratio : float
-        Poisson ratio ``nu`` in ``(-1, 0.5]``; 0.5 (incompressible) is allowed.
-
-    Returns
-    -------
-    young_modulus, poisson_ratio : float
-    """
-    e = _real_scalar("young_modulus", young_modulus)
-    nu = _real_scalar("poisson_ratio", poisson_ratio)
-    if not np.isfinite(e) or e <= 0.0:
-        raise ValueError(f"young_modulus must be finite and > 0 (Pa); got {e!r}")
-    if not np.isfinite(nu) or not (NU_MIN < nu <= NU_MAX):
-        raise ValueError(
-            f"poisson_ratio must be in ({NU_MIN:g}, {NU_MAX:g}] (0.5 = incompressible is allowed); got {nu!r}"
-        )
-    return e, nu
 
 
 def check_fixed(fixed, n: int) -> np.ndarray:

@@ -1,14 +1,15 @@
-"""Small organs and instrument scenes for the plugin's hard cases, and the BEM reference force.
-
-Shared by the coupling tests (``tests/organ_fixtures.py`` re-exports these names) and the
-hard-case matrix (:mod:`mjbem.bench.hardcases`):
+"""Small organs, instrument scenes and the BEM reference force: the validation fixtures the
+plugin's tests and its hard-case matrix (:mod:`mjbem.reference.hardcases`) share.
 
 - organs: the 10 cm organ-like body (:func:`organ_like_organ`, 492 coarse vertices at
   ``frequency=7``) held at one end or on its bottom, and a thin flap (:func:`plate_organ`, 600
   vertices) a grasper can close on. Both use one particle per coarse vertex, a once-subdivided
-  render mesh and the real BEM compliance (cached on disk after the first build);
-- scenes: MJCF templates for a mocap probe, a probe on a slide with a position servo, a free
-  probe and a two-jaw grasper, loaded around an organ with :func:`mjbem.load_scene`;
+  render mesh (:func:`particle_surfaces`) and the real BEM compliance (cached on disk after the
+  first build);
+- scenes: MJCF templates (:func:`body_scene`: one organ and one body, with or without a joint,
+  an actuator, an instrument declaration) for a mocap probe, a probe on a slide with a position
+  servo, a free probe, and a two-jaw grasper, loaded around an organ with
+  :func:`mjbem.load_scene`;
 - the reference: :func:`reference_force`, the force the BEM operator predicts for an
   instrument's pose, from the dense masked compliance and an exact non-negative least-squares
   solve of the contact complementarity problem, independent of the plugin's active set.
@@ -34,7 +35,10 @@ __all__ = [
     "organ_like_organ",
     "plate_organ",
     "top_point",
+    "particle_surfaces",
     "PROBE_RADIUS",
+    "body_scene",
+    "SLIDE_JOINT",
     "MOCAP_PROBE",
     "SLIDE_PROBE",
     "FREE_PROBE",
@@ -52,18 +56,26 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 
 
-def _surfaces(v, f, fixed):
-    """Coarse mesh, one particle per coarse vertex, once-subdivided render mesh."""
+def particle_surfaces(v, f, fixed, centroids: bool = False):
+    """Duck-typed ``OrganSurfaces`` of the mesh ``(v, f)``: the coarse mesh, one particle per
+    coarse vertex (and, with ``centroids``, one more at each face centroid), a once-subdivided
+    render mesh mapped from the particles, ``fixed`` the held vertices."""
     coarse = trimesh.Trimesh(v, f, process=False)
     n = len(v)
     incident = np.empty(n, dtype=np.int64)
     for j in range(3):
         incident[f[:, j]] = np.arange(len(f))
+    face = incident
     bary = (f[incident] == np.arange(n)[:, None]).astype(float)
+    positions = np.asarray(v, float).copy()
+    if centroids:
+        face = np.r_[incident, np.arange(len(f))]
+        bary = np.r_[bary, np.full((len(f), 3), 1.0 / 3.0)]
+        positions = np.einsum("pk,pkj->pj", bary, np.asarray(v, float)[f[face]])
     fine = coarse.subdivide()
-    particles = SimpleNamespace(positions=np.asarray(v, float).copy(), face=incident, barycentric=bary)
+    particles = SimpleNamespace(positions=positions, face=face, barycentric=bary)
     return SimpleNamespace(coarse=coarse, fine=fine, particles=particles,
-                           render_map=kernel_map(v, fine.vertices), fixed=fixed)
+                           render_map=kernel_map(positions, fine.vertices), fixed=fixed)
 
 
 def organ_like_organ(young_modulus=100e3, frequency=7, held="end", **material):
@@ -88,14 +100,14 @@ def organ_like_organ(young_modulus=100e3, frequency=7, held="end", **material):
         fixed = v[:, 0] < v[:, 0].min() + 0.25 * np.ptp(v[:, 0])
     else:
         fixed = v[:, 2] < v[:, 2].min() + 0.3 * np.ptp(v[:, 2])
-    s = _surfaces(v, f, fixed)
+    s = particle_surfaces(v, f, fixed)
     mat = Material.porcine_liver().replace(young_modulus=young_modulus, **material)
     return Organ(s, mat, fixed=fixed)
 
 
 @functools.lru_cache(maxsize=2)
 def _plate_mesh(size, n_vertices):
-    from mjbem.surfaces.build import remesh
+    from mjbem.surfaces.remesh import remesh
 
     box = trimesh.creation.box(extents=size)
     v, f = np.asarray(box.vertices), np.asarray(box.faces)
@@ -114,7 +126,7 @@ def plate_organ(young_modulus=100e3, size=(0.10, 0.06, 0.012), n_vertices=600, m
     ``**material``: other :class:`mjbem.organ.material.Material` fields (``poisson_ratio``, ...)."""
     v, f = _plate_mesh(tuple(size), int(n_vertices))
     fixed = v[:, 0] < -0.5 * size[0] + 0.2 * size[0]
-    s = _surfaces(v, f, fixed)
+    s = particle_surfaces(v, f, fixed)
     mat = Material.porcine_liver().replace(young_modulus=young_modulus, **material)
     return Organ(s, mat, fixed=fixed, mask_scale=mask_scale)
 
@@ -134,56 +146,62 @@ def top_point(organ, x=0.02):
 
 PROBE_RADIUS = 0.0025
 
-MOCAP_PROBE = """
-<mujoco>
-  <option timestep="{dt}"/>
-  <worldbody>
-    <light pos="0 0 1"/>
-    <body name="probe" mocap="true" pos="{x} {y} {z}">
-      <geom name="tip" type="sphere" size="{r}"/>
-      <geom name="shaft" type="capsule" size="{r} 0.05" pos="0 0 0.05"/>
-    </body>
-  </worldbody>
-  <custom>
-    <text name="mjbem:organ:organ" data="pos=0 0 0"/>
-    <text name="mjbem:instrument:probe" data="body=probe"/>
-  </custom>
-</mujoco>"""
+def body_scene(body: str, elements, *, mocap: bool = False,
+               option: str = ' integrator="implicitfast"', world=(), actuators=(),
+               instrument: bool = True) -> str:
+    """An MJCF template: the organ ``organ`` at the origin and one body ``body`` at
+    ``{x} {y} {z}``, timestep ``{dt}`` (``str.format`` fields, with those the elements use).
 
-SLIDE_PROBE = """
-<mujoco>
-  <option timestep="{dt}" integrator="implicitfast"/>
-  <worldbody>
-    <body name="probe" pos="{x} {y} {z}">
-      <joint name="slide" type="slide" axis="0 0 1"/>
-      <geom name="tip" type="sphere" size="{r}" mass="0.015"/>
-      <geom name="shaft" type="capsule" size="{r} 0.05" pos="0 0 0.05" mass="0.05"/>
-    </body>
-  </worldbody>
-  <actuator>
-    <position name="press" joint="slide" kp="{kp}" kv="{kv}" ctrlrange="-0.2 0.2"/>
-  </actuator>
-  <custom>
-    <text name="mjbem:organ:organ" data="pos=0 0 0"/>
-    <text name="mjbem:instrument:probe" data="body=probe"/>
-  </custom>
-</mujoco>"""
+    Parameters
+    ----------
+    body : str
+        The body's name (and the instrument's, with ``instrument``).
+    elements : sequence of str
+        The body's children, one MJCF element each (joint, geoms).
+    mocap : bool
+        A mocap body (no dofs, posed through ``data.mocap_pos``).
+    option : str
+        Attributes of ``<option>`` after ``timestep`` (leading space; "" for MuJoCo's defaults).
+    world : sequence of str
+        Elements of ``<worldbody>`` before the body (lights, a support).
+    actuators : sequence of str
+        Elements of ``<actuator>`` (none: no such block).
+    instrument : bool
+        Declare the body an instrument of the organ (``mjbem:instrument:<body>``); otherwise
+        it is a free-standing body that meets the organ through MuJoCo's own contacts.
+    """
+    lines = ["", "<mujoco>", '  <option timestep="{dt}"' + option + "/>", "  <worldbody>"]
+    lines += ["    " + e for e in world]
+    lines.append(f'    <body name="{body}"' + (' mocap="true"' if mocap else "") + ' pos="{x} {y} {z}">')
+    lines += ["      " + e for e in elements]
+    lines += ["    </body>", "  </worldbody>"]
+    if actuators:
+        lines += ["  <actuator>"] + ["    " + e for e in actuators] + ["  </actuator>"]
+    lines += ["  <custom>", '    <text name="mjbem:organ:organ" data="pos=0 0 0"/>']
+    if instrument:
+        lines.append(f'    <text name="mjbem:instrument:{body}" data="body={body}"/>')
+    lines += ["  </custom>", "</mujoco>"]
+    return "\n".join(lines)
 
-FREE_PROBE = """
-<mujoco>
-  <option timestep="{dt}" integrator="implicitfast"/>
-  <worldbody>
-    <body name="probe" pos="{x} {y} {z}">
-      <freejoint/>
-      <geom name="tip" type="sphere" size="{r}" mass="0.015"/>
-      <geom name="shaft" type="capsule" size="{r} 0.05" pos="0 0 0.05" mass="0.05"/>
-    </body>
-  </worldbody>
-  <custom>
-    <text name="mjbem:organ:organ" data="pos=0 0 0"/>
-    <text name="mjbem:instrument:probe" data="body=probe"/>
-  </custom>
-</mujoco>"""
+
+def _probe_geoms(massive: bool):
+    """The probe's 2.5 mm (``{r}``) sphere tip and capsule shaft (tip 15 g, shaft 50 g when
+    ``massive``)."""
+    tip, shaft = (' mass="0.015"', ' mass="0.05"') if massive else ("", "")
+    return ['<geom name="tip" type="sphere" size="{r}"' + tip + "/>",
+            '<geom name="shaft" type="capsule" size="{r} 0.05" pos="0 0 0.05"' + shaft + "/>"]
+
+
+SLIDE_JOINT = '<joint name="slide" type="slide" axis="0 0 1"/>'
+
+#: A mocap probe (position-controlled, no dofs) under MuJoCo's default integrator.
+MOCAP_PROBE = body_scene("probe", _probe_geoms(False), mocap=True, option="",
+                         world=['<light pos="0 0 1"/>'])
+#: A 65 g probe on a vertical slide with a position servo (``{kp}``, ``{kv}``).
+SLIDE_PROBE = body_scene("probe", [SLIDE_JOINT, *_probe_geoms(True)], actuators=[
+    '<position name="press" joint="slide" kp="{kp}" kv="{kv}" ctrlrange="-0.2 0.2"/>'])
+#: A free 65 g probe.
+FREE_PROBE = body_scene("probe", ["<freejoint/>", *_probe_geoms(True)])
 
 #: The two-jaw grasper of ``models/instruments``, shaft along +x, jaws pointing -x, moving
 #: jaw above (the mount frame turns the grasper's +z shaft onto +x).
@@ -288,7 +306,7 @@ def reference_force(organ, points, geom_boxes, directions, Xi=None):
     """
     from scipy.optimize import nnls
 
-    from mjbem.plugin.coupling import line_interval
+    from mjbem.plugin.geometry import line_interval
 
     if not directions:
         return np.zeros(3)

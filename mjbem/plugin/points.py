@@ -1,0 +1,88 @@
+"""The organ's contact points: where instruments can press it.
+
+Each point lies on a coarse face, with the face's corners and its barycentric weights: a force
+at a point is a nodal load on those corners, and the point's displacement is the blend of
+theirs. :meth:`ContactPoints.refined` (vertices, edge midpoints, face centroids) is what the
+coupling uses when the organ's first particles are its coarse vertices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+__all__ = ["ContactPoints"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ContactPoints:
+    """The organ's contact points: its particles, with their coarse faces and rest normals.
+
+    Attributes
+    ----------
+    rest : (p, 3) float
+        Rest positions (m), organ's world frame.
+    normals : (p, 3) float
+        Unit outward rest normals (barycentric blend of area-weighted vertex normals).
+    corners : (p, 3) int
+        Coarse vertices of each point's face.
+    weights : (p, 3) float
+        Barycentric weights on those vertices.
+    """
+
+    rest: np.ndarray
+    normals: np.ndarray
+    corners: np.ndarray
+    weights: np.ndarray
+
+    @classmethod
+    def from_mesh(cls, vertices, faces, face, barycentric):
+        """Points on a coarse mesh given by face and barycentric coordinates.
+
+        Parameters
+        ----------
+        vertices : (n, 3) float
+        faces : (f, 3) int
+        face : (p,) int
+        barycentric : (p, 3) float
+        """
+        vertices = np.asarray(vertices, dtype=float)
+        faces = np.asarray(faces, dtype=np.int64)
+        face = np.asarray(face, dtype=np.int64)
+        w = np.asarray(barycentric, dtype=float)
+        tri = vertices[faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # 2 * area * normal
+        vn = np.zeros_like(vertices)
+        for k in range(3):
+            np.add.at(vn, faces[:, k], cross)
+        vn /= np.linalg.norm(vn, axis=1, keepdims=True)
+        corners = faces[face]
+        normals = np.einsum("pk,pkj->pj", w, vn[corners])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        rest = np.einsum("pk,pkj->pj", w, vertices[corners])
+        return cls(rest=rest, normals=normals, corners=corners, weights=w)
+
+    @classmethod
+    def refined(cls, vertices, faces):
+        """The coarse vertices, the midpoints of the coarse edges and the face centroids.
+
+        About 6 points per coarse vertex, 2x denser than the vertices: instruments narrower
+        than the coarse mesh spacing (a 4 mm jaw on a 7 mm liver mesh) still find points to
+        press. The first ``n`` points are the vertices, in order.
+        """
+        faces = np.asarray(faces, dtype=np.int64)
+        n, f = len(vertices), len(faces)
+        vface = np.empty(n, dtype=np.int64)
+        vface[faces.ravel()] = np.repeat(np.arange(f), 3)
+        vbary = (faces[vface] == np.arange(n)[:, None]).astype(float)
+        edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+        edges, first = np.unique(edges, axis=0, return_index=True)
+        eface = first % f
+        ebary = 0.5 * ((faces[eface] == edges[:, :1]) | (faces[eface] == edges[:, 1:])).astype(float)
+        face = np.r_[vface, eface, np.arange(f)]
+        bary = np.r_[vbary, ebary, np.full((f, 3), 1.0 / 3.0)]
+        return cls.from_mesh(vertices, faces, face, bary)
+
+    def __len__(self) -> int:
+        return len(self.rest)
