@@ -687,67 +687,11 @@ def glfw_backend() -> bool:
 
 def organ_mesh_job(plugin, versions: dict):
     """A :meth:`mjbem.envs.viewer.Viewer.sync` ``mesh_job`` for the organs whose particles
-    moved since ``versions`` (updated here): a copy of their particle positions now (cheap,
-    on the stepping thread); the job computes the deformed render vertices and normals from it
-    on the view thread and commits them into the model under the view's lock.
-
-    Returns None when no organ moved, False when an organ's render mesh cannot be computed from
-    a snapshot (then write it with ``plugin.update_render_mesh``).
-    """
-    items = []
-    for h in plugin.organs.values():
-        if h.mesh_id < 0 or versions.get(h.name) == h.version:
-            continue
-        o = h.organ
-        if (h.render_transform is None or getattr(o, "_render_map", None) is None
-                or getattr(o, "_fine_rest", None) is None or not hasattr(o, "_rest")):
-            return False
-        items.append((h, np.array(o._x, dtype=float)))
-        versions[h.name] = h.version
-    if not items:
-        return None
-    model = plugin.model
-
-    def job():
-        out = []
-        for h, x in items:
-            o = h.organ
-            M, t = h.render_transform
-            local = (o._fine_rest + o._render_map @ (x - o._rest)) @ M + t
-            out.append((h, local, _vertex_normals(model, h, local)))
-
-        def commit():
-            for h, local, nrm in out:
-                adr, n = int(model.mesh_vertadr[h.mesh_id]), int(model.mesh_vertnum[h.mesh_id])
-                model.mesh_vert[adr : adr + n] = local
-                if nrm is not None:
-                    nadr = int(model.mesh_normaladr[h.mesh_id])
-                    model.mesh_normal[nadr : nadr + len(nrm)] = nrm
-            return [h.mesh_id for h, _, _ in out]
-        return commit
-    return job
-
-
-def _vertex_normals(model, h, vertices):
-    """Area-weighted vertex normals of a render mesh (as the scene computes them), or None
-    where the compiler did not store one normal per vertex."""
-    import scipy.sparse as sp
-
-    nnum = int(model.mesh_normalnum[h.mesh_id])
-    if nnum != len(vertices):
-        return None
-    S = getattr(h, "normal_matrix", None)
-    if S is None:
-        fadr, fnum = int(model.mesh_faceadr[h.mesh_id]), int(model.mesh_facenum[h.mesh_id])
-        faces = np.asarray(model.mesh_face[fadr : fadr + fnum], dtype=np.int64)
-        S = (sp.csr_matrix((np.ones(3 * fnum), (faces.ravel(), np.repeat(np.arange(fnum), 3))),
-                           shape=(nnum, fnum)), faces)
-        h.normal_matrix = S                        # the scene's cache, in its format
-    incidence, faces = S
-    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
-    nrm = incidence @ np.cross(b - a, c - a)
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-    return nrm
+    moved since ``versions`` (updated here): :meth:`mjbem.plugin.scene.ScenePlugin.render_snapshot`
+    (a copy of their particle positions now, on the stepping thread; the job computes the
+    deformed render meshes on the view thread and commits them under the view's lock).
+    None when no organ moved."""
+    return plugin.render_snapshot(versions)
 
 
 class OrganSync:
@@ -780,17 +724,6 @@ class OrganSync:
             return False
         before = dict(self._versions)
         job = organ_mesh_job(self.plugin, self._versions)
-        if job is False:                           # no snapshot possible: write them here
-            if not v.lock().acquire(blocking):
-                self.skipped += 1
-                return False
-            try:
-                changed = self.plugin.update_render_mesh(None)
-                meshes = ([h.mesh_id for h in self.plugin.organs.values() if h.mesh_id >= 0]
-                          if changed else ())
-                return v.sync(data, meshes=meshes)
-            finally:
-                v.lock().release()
         if v.sync(data, mesh_job=job, blocking=blocking):
             return True
         self._versions = before                    # not taken: snapshot again next time

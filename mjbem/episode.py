@@ -9,7 +9,9 @@ in time:
    ``PRESS_DEPTH`` deeper, holds, and rises again;
 2. **grasp**: the grasper (mocap shaft, jaw on a position servo) opens its jaws, advances over the
    liver's edge, closes (the plugin grasps the tissue both jaws squeeze), lifts ``LIFT``,
-   holds, opens (the plugin lets go) and backs off, while the liver recovers with its viscosity.
+   holds, opens (the plugin lets go as the jaws open: the tissue settles onto the lower jaw),
+   lowers the jaws by the lift (handing the tissue back) and backs off, while the liver recovers
+   with its viscosity.
 
 Every MuJoCo step records the force sensors (``liver_probe_force``, ``liver_grasper_force``),
 the number of grasped surface points, and the plugin's timings (MuJoCo's step, the organ
@@ -46,6 +48,13 @@ LIFT = 0.01
 LIFT_SPEED = 0.02
 GRASP_HOLD = 0.3
 RECOVERY = 0.6
+#: Lowering after the release stops once the grasper's force is down to this share of its value
+#: when the lowering started (the tissue is back on its own; the organ's viscous lag does the rest).
+LOWERED_FORCE = 0.002
+#: The jaws count as open (the advance starts) within this of ``JAW_OPEN`` (m).
+JAW_OPEN_TOLERANCE = 5e-4
+#: Phases of the grasp, in order (:class:`Script`), and the phases in which it is held.
+GRASP_PHASES = ("open", "advance", "close", "lift", "release", "lower", "back off")
 #: Video frame rate (frames per simulated second).
 FPS = 30
 
@@ -58,29 +67,46 @@ class Script:
     ----------
     model, data : mujoco.MjModel, mujoco.MjData
     plugin : mjbem.plugin.scene.ScenePlugin
+    press : bool
+        Whether the probe presses first (False: the grasp alone, from the "open" phase).
+    organ : str
+        The organ the grasper takes (its border at the grasper's x).
     """
 
     model: object
     data: object
     plugin: object
+    press: bool = True
+    organ: str = "liver"
 
     def __post_init__(self):
         m = self.model
         self.probe = int(m.body("probe").mocapid[0])
         self.grasper = int(m.body("grasper").mocapid[0])
         self.jaw = int(m.actuator("grasper_open").id)
+        self.jaw_qpos = int(m.jnt_qposadr[m.actuator_trnid[self.jaw, 0]])
         self.probe_start = self.data.mocap_pos[self.probe].copy()
         self.grasper_start = self.data.mocap_pos[self.grasper].copy()
         self.grasp_at = self.grasp_position()
-        self.phase = "descend"
+        self.phase = "descend" if self.press else "open"
         self.phase_start = 0.0
         self.contact_z = None
+
+    @property
+    def coupling(self):
+        return self.plugin.organs[self.organ].coupling
+
+    def grasper_force(self) -> float:
+        """|force| (N) of the organ on the grasper at the last step."""
+        c = self.coupling
+        k = [ins.name for ins in c.instruments].index("grasper")
+        return float(np.linalg.norm(c.instrument_forces[k]))
 
     def grasp_position(self) -> np.ndarray:
         """Where the grasper's origin goes to grasp the liver's inferior border at the
         grasper's x (:func:`grasp_site`), m, world."""
-        v = np.asarray(self.plugin.surface("liver"))
-        free = ~self.plugin.organs["liver"].organ.fixed
+        v = np.asarray(self.plugin.surface(self.organ))
+        free = ~self.plugin.organs[self.organ].organ.fixed
         return grasp_site(v, free, self.grasper_start[0], JAW_OPEN)[1]
 
     def _to(self, phase, t):
@@ -105,8 +131,12 @@ class Script:
         elif self.phase == "rise":
             d.mocap_pos[self.probe, 2] = min(z + DESCENT_SPEED * dt, self.probe_start[2])
             if z >= self.contact_z + 0.02:
-                self._to("advance", t)
+                self._to("open", t)
                 d.ctrl[self.jaw] = JAW_OPEN
+        elif self.phase == "open":                       # open the jaws before moving in
+            d.ctrl[self.jaw] = JAW_OPEN
+            if d.qpos[self.jaw_qpos] >= JAW_OPEN - JAW_OPEN_TOLERANCE or s >= 1.0:
+                self._to("advance", t)
         elif self.phase == "advance":
             d.ctrl[self.jaw] = JAW_OPEN
             path = self.grasp_at - self.grasper_start
@@ -116,7 +146,7 @@ class Script:
                 self._to("close", t)
         elif self.phase == "close":
             d.ctrl[self.jaw] = JAW_OPEN * max(0.0, 1.0 - s / CLOSE_TIME)
-            holding = bool(self.plugin.organs["liver"].coupling.grasps)
+            holding = bool(self.coupling.grasps)
             if (holding and s >= 0.05) or s >= CLOSE_TIME + 0.3:
                 self.lift_start = d.mocap_pos[self.grasper].copy()
                 self._to("lift", t)
@@ -124,9 +154,21 @@ class Script:
             d.mocap_pos[self.grasper, 2] = self.lift_start[2] + min(LIFT, LIFT_SPEED * s)
             if LIFT_SPEED * s >= LIFT + LIFT_SPEED * GRASP_HOLD:
                 self._to("release", t)
-        elif self.phase == "release":
+        elif self.phase == "release":                    # open: the grip lets go as they open
             d.ctrl[self.jaw] = JAW_OPEN
-            if s >= 0.1:
+            if s >= 0.1 and not self.coupling.grasping.active:
+                self.lower_start = d.mocap_pos[self.grasper].copy()
+                self.lower_force = self.lowest_force = self.grasper_force()
+                self._to("lower", t)
+        elif self.phase == "lower":                      # hand the lifted tissue back down
+            f = self.grasper_force()
+            self.lowest_force = min(self.lowest_force, f)
+            # down by the lift at most, and only while the tissue still rests on the lower jaw:
+            # once its load is handed back (or the other jaw starts pressing), back off
+            unloaded = f <= LOWERED_FORCE * self.lower_force or f > self.lowest_force + 1e-3
+            if not unloaded:
+                d.mocap_pos[self.grasper, 2] = self.lower_start[2] - min(LIFT, LIFT_SPEED * s)
+            if unloaded or LIFT_SPEED * s >= LIFT:
                 self.release_pos = d.mocap_pos[self.grasper].copy()
                 self._to("back off", t)
         elif self.phase == "back off":
@@ -227,6 +269,7 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
     frames, frame_every = [], max(1, int(round(1.0 / (FPS * dt))))
 
     rows = []
+    letting_go = []                   # per step: a grasp handing its load back (the release)
     t, k = 0.0, 0
     wall0 = time.perf_counter()
     with CompileWatch() as compiles:
@@ -241,6 +284,7 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
                          int(coupling.stats.get("grasped", 0)), script.phase,
                          plugin.timings["mujoco"], plugin.timings["organs"],
                          compiles.seconds - before))
+            letting_go.append(bool(coupling.grasping.releasing))
             if renderer is not None and k % frame_every == 0:
                 plugin.update_render_mesh(renderer)
                 renderer.update_scene(data, camera="overview")
@@ -274,7 +318,8 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
         written_video = write_video(video, (side_by_side(f, panel.frame(i + 1)) for i, f in enumerate(frames)),
                                     fps=FPS)
 
-    _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s, organs_s, compile_s,
+    _report(out, scene, model, times, probe, grasper, grasped, phases, np.array(letting_go, bool),
+            mujoco_s, organs_s, compile_s,
             wall, k, written_trace, written_video, why, len(frames))
     return {"times": times, "probe_force": probe, "grasper_force": grasper, "grasped": grasped,
             "phases": phases, "mujoco_s": mujoco_s, "organs_s": organs_s,
@@ -295,7 +340,44 @@ def _write_trace(path, times, probe, grasper, grasped, phases):
     return path
 
 
-def _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s, organs_s, compile_s,
+def _largest_step(F, rows) -> str:
+    """The largest one-step change of the force (k, 3) into any of ``rows`` (bool), N."""
+    d = np.linalg.norm(np.diff(F, axis=0), axis=1)[rows[1:]]
+    return f"{d.max():.3f} N" if d.size else "-"
+
+
+def _report_grasp(p, times, grasper, grasped, phases, letting_go) -> None:
+    """The grasp's phases: approach and closing, held (lifting), letting go, after the release."""
+    fg = np.linalg.norm(grasper, axis=1)
+    idx = np.arange(len(fg))
+    held = grasped > 0
+    first = int(np.flatnonzero(held)[0])
+    before = np.isin(phases, ("open", "advance", "close")) & (idx < first)
+    lifted = held & (phases == "lift")
+    p(f"  grasp: {grasped.max()} surface points grasped at {times[first]:.3f} s "
+      f"({fg[first]:.3f} N at the capture; approach and closing: max {fg[before].max():.3f} N, "
+      f"largest step {_largest_step(grasper, before)})")
+    p(f"    while grasped: max grasper force {fg[held].max():.3f} N"
+      + (f" (lifted {LIFT * 1e3:g} mm and held)" if lifted.any() else "")
+      + f", largest step {_largest_step(grasper, held)}")
+    go = np.flatnonzero(letting_go)
+    if go.size:
+        a, b = int(go[0]), int(go[-1])
+        p(f"    release: from {times[a]:.3f} s the held {fg[a - 1]:.3f} N handed back as the jaws "
+          f"open, over {(times[b] - times[a]) * 1e3:.0f} ms (largest step "
+          f"{_largest_step(grasper, letting_go)})")
+        after = idx > b
+        if after.any():
+            p(f"    after release: max grasper force {fg[after].max():.3f} N (the tissue on the "
+              f"lower jaw, lowered back), largest step {_largest_step(grasper, after)}, "
+              f"at the end {fg[-1]:.2e} N")
+    elif not held[-1]:
+        p(f"    released at {times[np.flatnonzero(held)[-1]]:.3f} s; grasper force at the end "
+          f"{fg[-1]:.2e} N")
+
+
+def _report(out, scene, model, times, probe, grasper, grasped, phases, letting_go, mujoco_s,
+            organs_s, compile_s,
             wall, steps, trace, video, why, n_frames):
     p = lambda *a: print(*a, file=out)  # noqa: E731
     fp, fg = np.linalg.norm(probe, axis=1), np.linalg.norm(grasper, axis=1)
@@ -309,16 +391,8 @@ def _report(out, scene, model, times, probe, grasper, grasped, phases, mujoco_s,
                                      f"{np.ptp(fp[hold]):.2e} N)" if hold.any() else ""))
     else:
         p("  press: the probe never touched the liver")
-    lifted = phases == "lift"
     if grasped.max() > 0:
-        first = np.flatnonzero(grasped > 0)[0]
-        p(f"  grasp: {grasped.max()} surface points grasped at {times[first]:.3f} s; max grasper "
-          f"force {fg.max():.3f} N; while lifting {LIFT * 1e3:g} mm: {fg[lifted].max():.3f} N"
-          if lifted.any() else f"  grasp: {grasped.max()} points grasped")
-        released = np.flatnonzero((grasped == 0) & (np.arange(len(grasped)) > first))
-        if released.size:
-            p(f"  release: at {times[released[0]]:.3f} s; grasper force at the end "
-              f"{fg[-1]:.2e} N")
+        _report_grasp(p, times, grasper, grasped, phases, letting_go)
     else:
         p(f"  grasp: nothing grasped (max grasper force {fg.max():.3f} N)")
     touching = (fp > 0) | (fg > 0)

@@ -17,6 +17,7 @@ __all__ = ["select_backend", "CHOICE"]
 
 #: What :func:`select_backend` did, in words (for the programs' output).
 CHOICE = "not chosen yet"
+_CHOSEN = ""        # the backend this module set, if any
 
 # (MUJOCO_GL value, the shared library it needs), in the order tried on a headless machine
 _HEADLESS_BACKENDS = (("egl", "EGL"), ("osmesa", "OSMesa"))
@@ -28,8 +29,10 @@ def select_backend() -> str:
     Kept as it is when the user set ``MUJOCO_GL``, when MuJoCo is already imported (too late to
     change), on a machine with a display (MuJoCo's default, GLFW, works there) and off Linux.
     """
-    global CHOICE
+    global CHOICE, _CHOSEN
     given = os.environ.get("MUJOCO_GL")
+    if _CHOSEN and given == _CHOSEN:
+        return CHOICE                                  # chosen here before: say what was done
     if given:
         CHOICE = f"MUJOCO_GL={given} (set by the user)"
     elif "mujoco" in sys.modules:
@@ -40,7 +43,7 @@ def select_backend() -> str:
     else:
         for backend, library in _HEADLESS_BACKENDS:
             if ctypes.util.find_library(library):
-                os.environ["MUJOCO_GL"] = backend
+                os.environ["MUJOCO_GL"] = _CHOSEN = backend
                 CHOICE = f"MUJOCO_GL={backend} (no display; lib{library} found)"
                 break
         else:

@@ -23,7 +23,7 @@ from mjbem.plugin.coupling import (
     solve_contacts,
 )
 
-from mjbem.reference.scenes import GRASPER_FILE, GRASPER_SCENE
+from mjbem.reference.scenes import GRASPER_FILE, GRASPER_SCENE, SLIDE_JOINT, body_scene
 from organ_fixtures import (
     MOCAP_PROBE,
     PROBE_RADIUS,
@@ -379,21 +379,10 @@ def _contact_force(model, data, i):
     return f[:3]
 
 
-PADDLE = """
-<mujoco>
-  <option timestep="{dt}" integrator="implicitfast" gravity="0 0 0"/>
-  <worldbody>
-    <geom name="support" type="plane" size="0.2 0.2 0.01" pos="0 0 {floor}"/>
-    <body name="paddle" pos="{x} {y} {z}">
-      <joint name="slide" type="slide" axis="0 0 1"/>
-      <geom name="paddle" type="box" size="0.02 0.02 0.002" mass="0.2"/>
-    </body>
-  </worldbody>
-  <custom>
-    <text name="mjbem:organ:organ" data="pos=0 0 0"/>
-    <text name="mjbem:instrument:paddle" data="body=paddle"/>
-  </custom>
-</mujoco>"""
+PADDLE = body_scene("paddle", [SLIDE_JOINT,
+                               '<geom name="paddle" type="box" size="0.02 0.02 0.002" mass="0.2"/>'],
+                    option=' integrator="implicitfast" gravity="0 0 0"',
+                    world=['<geom name="support" type="plane" size="0.2 0.2 0.01" pos="0 0 {floor}"/>'])
 
 
 def test_1000_N_push_stays_bounded_and_finite():
@@ -472,7 +461,7 @@ def test_instrument_starting_inside_is_reported_then_released():
 # grasping
 # --------------------------------------------------------------------------------------------
 
-GRASPER = GRASPER_SCENE   # the grasper mounted shaft along +x (mjbem.bench.cases)
+GRASPER = GRASPER_SCENE   # the grasper mounted shaft along +x (mjbem.reference.scenes)
 
 
 def test_grasp_drags_the_surface_and_release_recovers():
@@ -558,8 +547,12 @@ def _grasper_on_plate(dt, integrator="implicitfast"):
 def test_grasp_jaw_holds_its_stop_and_opening_releases_at_once(dt):
     """Squeezed shut (servo target 9 mm, 3 mm inside the tissue), the moving jaw stops where it
     captured the tissue and stays there while the grasper lifts; commanding it open releases
-    the grasp on that step, restores the jaw's joint and control ranges, and does not grasp
-    again while the jaws open."""
+    the grasp on that step (its bilateral hold ends: the load it carried is handed back as the
+    jaws open, mjbem.plugin.grasp), restores the jaw's joint and control ranges once the load
+    is back (within GRASP_RELEASE_TIME; before issue 13 they were restored on the open step,
+    with the whole load dropped at once), and does not grasp again while the jaws open."""
+    from mjbem.plugin.grasp import GRASP_RELEASE_TIME
+
     model, data, plugin, coupling = _grasper_on_plate(dt)
     jaw = model.joint("grasper_jaw_a")
     q = lambda: float(data.qpos[jaw.qposadr[0]])                     # noqa: E731
@@ -582,6 +575,10 @@ def test_grasp_jaw_holds_its_stop_and_opening_releases_at_once(dt):
     data.ctrl[0] = 0.015                                             # open
     plugin.step()
     assert not coupling.grasps, f"{msg}; still grasping one step after the open command"
+    for _ in range(int(round(GRASP_RELEASE_TIME / dt)) + 1):
+        plugin.step()
+        assert not coupling.grasps, "grasped again while the jaws open"
+    assert not coupling.grasping.active, f"{msg}; still letting go after {GRASP_RELEASE_TIME} s"
     assert np.array_equal(model.jnt_range[jaw.id], ranges[0])
     assert np.array_equal(model.actuator_ctrlrange[0], ranges[1])
     for _ in range(int(round(0.05 / dt))):
@@ -772,3 +769,38 @@ def test_soak_100000_steps():
     assert drift < 1e-9, msg
     again, _, _ = _soak_checks(100_000)
     assert _same(d_full, again), "the same inputs must give the same result, bit for bit"
+
+
+def test_small_dense_solves_against_numpy():
+    """The contact solve's compiled dense solves (a hand-written LU, and the pseudo-inverse of
+    the singular fallback) against NumPy's LAPACK ones, on random and on rank-deficient
+    systems: equal to rounding (1e-10 relative for these conditioned matrices)."""
+    from mjbem.plugin.solve_kernels import lu_solve, pinv_solve, solve_small
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 5, 12):
+        A = rng.normal(size=(n, n)) + n * np.eye(n)
+        b = rng.normal(size=n)
+        x, ok = lu_solve(A, b)
+        assert ok
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(solve_small(A, b, 1e-4), np.linalg.solve(A, b), rtol=1e-10,
+                                   atol=1e-12)
+    # two identical rows (two constraints on one point): singular, the minimum-norm answer
+    B = rng.normal(size=(4, 4))
+    B = B @ B.T
+    B[1] = B[0]
+    B[:, 1] = B[:, 0]
+    rhs = rng.normal(size=4)
+    rhs[1] = rhs[0]
+    expect = np.linalg.lstsq(B, rhs, rcond=1e-4)[0]
+    np.testing.assert_allclose(pinv_solve(B, rhs, 1e-4), expect, rtol=1e-6, atol=1e-12)
+    # solve_small keeps an elimination answer when it is of the size the system implies (as
+    # LAPACK's did): it must solve the consistent system and stay bounded
+    x = solve_small(B, rhs, 1e-4)
+    np.testing.assert_allclose(B @ x, rhs, rtol=1e-8, atol=1e-12)
+    assert np.abs(x).max() <= 1e3 * np.abs(rhs).max() / np.abs(np.diag(B)).min()
+    assert not lu_solve(np.zeros((2, 2)), np.ones(2))[1]
+    # an exactly zero pivot falls back to the pseudo-inverse
+    Z = np.array([[1.0, 1.0], [1.0, 1.0]])
+    np.testing.assert_allclose(solve_small(Z, np.array([2.0, 2.0]), 1e-4), [1.0, 1.0], rtol=1e-12)

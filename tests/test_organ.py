@@ -17,9 +17,9 @@ import pytest
 import trimesh
 
 from mjbem.bem.operator import Compliance
-from mjbem.surfaces.interp import kernel_map
 from mjbem.organ.material import Material
 from mjbem.organ.organ import SETTLE_CHECK_INTERVAL, Organ
+from mjbem.reference.scenes import particle_surfaces
 from mjbem.surfaces.shapes import geodesic_sphere
 
 # Tolerances, in one place.
@@ -38,20 +38,7 @@ DT = 0.01       # s
 def sphere_surfaces(frequency: int = 3, radius: float = RADIUS):
     """Duck-typed ``OrganSurfaces``: coarse sphere, particles at vertices and face centroids."""
     v, f = geodesic_sphere(frequency, radius)
-    coarse = trimesh.Trimesh(v, f, process=False)
-    n = len(v)
-    incident = np.empty(n, dtype=np.int64)
-    for j in range(3):
-        incident[f[:, j]] = np.arange(len(f))
-    vertex_bary = (f[incident] == np.arange(n)[:, None]).astype(float)
-    face = np.r_[incident, np.arange(len(f))]
-    bary = np.r_[vertex_bary, np.full((len(f), 3), 1.0 / 3.0)]
-    positions = np.einsum("pk,pkj->pj", bary, v[f[face]])
-    fine = coarse.subdivide()
-    render_map = kernel_map(positions, fine.vertices)
-    particles = SimpleNamespace(positions=positions, face=face, barycentric=bary)
-    return SimpleNamespace(coarse=coarse, fine=fine, particles=particles, render_map=render_map,
-                           fixed=v[:, 2] < -0.6 * radius)
+    return particle_surfaces(v, f, v[:, 2] < -0.6 * radius, centroids=True)
 
 
 class SPDCompliance:

@@ -17,7 +17,7 @@ import pytest
 from mjbem.models import MODELS_DIR
 from mjbem.plugin.coupling import OverdriveWarning
 from mjbem.plugin.detection import MAX_INDENTATION
-from mjbem.plugin.scene import load_scene, spec_from_file
+from mjbem.plugin.scene import load_scene, spec_from_file, spec_from_string
 
 LIVER = MODELS_DIR / "scenes" / "liver.xml"
 KIDNEY = MODELS_DIR / "scenes" / "kidney.xml"
@@ -66,6 +66,10 @@ def test_spec_from_file_is_quiet_and_keeps_the_names(capfd):
     out, err = capfd.readouterr()
     assert "empty prefix" not in out + err
     assert spec.body("probe") is not None and spec.actuator("grasper_open") is not None
+    xml = LIVER.read_text().replace("../instruments/", str(LIVER.parents[1] / "instruments") + "/")
+    spec = spec_from_string(xml)
+    out, err = capfd.readouterr()
+    assert "empty prefix" not in out + err and spec.body("grasper") is not None
 
 
 def _reset(plugin):

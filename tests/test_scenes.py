@@ -9,6 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from mjbem.reference.scenes import body_scene
+
 import mjbem
 from mjbem.plugin.scene import parse_scene
 
@@ -109,19 +111,9 @@ def test_reset_restores_the_rest_state_exactly():
 # a free body (not an instrument) resting on the organ's flex collision surface
 # --------------------------------------------------------------------------------------------
 
-DROP_SCENE = """
-<mujoco>
-  <option timestep="{dt}" integrator="implicitfast"/>
-  <worldbody>
-    <body name="plate" pos="{x} {y} {z}">
-      <freejoint/>
-      <geom name="plate" type="box" size="{half} {half} {thick}" mass="{m}"/>
-    </body>
-  </worldbody>
-  <custom>
-    <text name="mjbem:organ:organ" data="pos=0 0 0"/>
-  </custom>
-</mujoco>"""
+DROP_SCENE = body_scene("plate", ["<freejoint/>",
+                                   '<geom name="plate" type="box" size="{half} {half} {thick}" mass="{m}"/>'],
+                        instrument=False)
 DROP_DT = 0.002          # s
 DROP_HALF = 0.015        # m: a 3 x 3 cm plate, 6 mm thick (a sphere rolls off the convex top)
 DROP_THICK = 0.003       # m, half thickness

@@ -38,9 +38,13 @@ part that dominated them, and the steps above p99 are summarised by phase, by co
 by cause.
 
 Targets (issue 13), on an idle machine: median <= 200 us, p99 <= 600 us, max <= 1 ms in every
-scene. A shared or loaded machine preempts the process at random: the max and p99.9 then measure
-the machine, not the plugin (run it idle; the worst-step list tells a preemption, whose time
-lies in no part of the step, from the plugin's own tail).
+scene (the verdict column checks the wall-clock figures). A shared or loaded machine preempts the
+process at random, and a preemption's milliseconds land in whichever part of the step was
+running: the wall-clock p99.9 and max then measure the machine, not the plugin. Two columns
+tell them apart: the CPU time of each step (``time.process_time_ns``: what the process itself
+ran, without the time it was off the CPU), and with ``--repeat R`` the per-step minimum over R
+runs of the same steps (the motion and the plugin are deterministic; a preemption seldom hits
+the same step twice), whose worst steps are the plugin's own tail.
 """
 
 from __future__ import annotations

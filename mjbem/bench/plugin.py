@@ -121,9 +121,9 @@ def _without_organs(scene):
     """The scene's spec with its organ declarations removed (instruments stay)."""
     import mujoco
 
-    from mjbem.plugin.scene import ORGAN_PREFIX
+    from mjbem.plugin.scene import ORGAN_PREFIX, spec_from_file
 
-    spec = mujoco.MjSpec.from_file(str(scene))
+    spec = spec_from_file(scene)
     for text in list(spec.texts):
         if text.name.startswith(ORGAN_PREFIX):
             spec.delete(text)
@@ -142,7 +142,9 @@ def scene_costs(scene=SCENE, steps=1500, coarse_vertices=None, organ=None):
 
         organ = Organ.from_model("liver", coarse_vertices=coarse_vertices)
     model, data, plugin = mjbem.load_scene(scene, organs=None if organ is None else {"liver": organ})
-    bare = mujoco.MjModel.from_xml_path(str(scene))           # the same scene, organ absent
+    from mjbem.plugin.scene import quiet_compile
+
+    bare = quiet_compile(_without_organs(scene))             # the same scene, organ absent
     bare_data = mujoco.MjData(bare)
     h = plugin.organs["liver"]
     out = {"coarse_vertices": h.organ.n_vertices, "particles": h.organ.n_particles,

@@ -58,10 +58,17 @@ from scipy.spatial import cKDTree
 
 from mjbem.organ.folder import FILES, quality_dict, sizes_table, write_model_folder
 from mjbem.organ.loader import FORMAT_VERSION, fixed_vertices, held_points
+from mjbem.surfaces.held import held_near_label, rim_voxels, voxel_distance
 from mjbem.organ.material import PRESETS, Material
 from mjbem.surfaces import from_volume, read_volume
 
-__all__ = ["import_organ", "held_near_label", "voxel_distance", "parse_rule", "main",
+#: How imported segmentations are smoothed (``from_volume(smooth=...)``): anti-aliased, no voxel
+#: staircase, volume kept and every vertex within half a voxel of the segmentation's boundary
+#: (:func:`mjbem.surfaces.volume.smooth_surface`). Stored in ``organ.json`` (``fine.smooth``) so
+#: that other resolutions are rebuilt the same way.
+SMOOTHING = "antialias"
+
+__all__ = ["import_organ", "parse_rule", "main",
            "DEFAULT_HELD_DISTANCE", "DEFAULT_COARSE_VERTICES",
            "RAS_TO_ORGAN", "LPS_TO_ORGAN"]
 
@@ -83,58 +90,6 @@ _CONNECTIVITY_6 = ndimage.generate_binary_structure(3, 1)
 # --------------------------------------------------------------------------------------------
 # the held region of a label
 # --------------------------------------------------------------------------------------------
-
-
-def _rim(mask) -> np.ndarray:
-    """Voxel indices (k, 3) of ``mask`` with a face neighbour outside it: the only voxels that can
-    be nearest to a point outside the label."""
-    mask = np.asarray(mask, dtype=bool)
-    return np.argwhere(mask & ~ndimage.binary_erosion(mask, structure=_CONNECTIVITY_6, border_value=0))
-
-
-def _to_index(points, spacing, origin, direction) -> np.ndarray:
-    """Continuous voxel indices of points (the inverse of ``origin + direction @ (ijk * spacing)``)."""
-    rot = np.eye(3) if direction is None else np.asarray(direction, dtype=float)
-    offset = np.asarray(points, dtype=float) - np.asarray(origin, dtype=float)
-    return (offset @ rot) / np.asarray(spacing, dtype=float)
-
-
-def voxel_distance(points, held_mask, spacing, origin, direction) -> np.ndarray:
-    """Distance of points to the nearest voxel centre of a label, in voxels (measured in voxel
-    index space: one voxel along each axis whatever its size in metres).
-
-    Parameters
-    ----------
-    points : (m, 3) float
-        Points (m) in the grid's frame.
-    held_mask : (n0, n1, n2) bool
-        The label's voxels (``volume.npz``'s ``held_bits``).
-    spacing, origin : (3,) float
-        The grid's voxel size and the centre of voxel ``(0, 0, 0)`` (m).
-    direction : (3, 3) float or None
-        Directions of the array axes (columns); None: the identity.
-
-    Returns
-    -------
-    (m,) float
-        ``inf`` where the label has no voxel.
-    """
-    rim = _rim(held_mask)
-    ijk = _to_index(points, spacing, origin, direction)
-    if len(rim) == 0:
-        return np.full(len(ijk), np.inf)
-    return cKDTree(rim.astype(float)).query(ijk)[0]
-
-
-def held_near_label(points, held_mask, spacing, origin, direction, distance_voxels) -> np.ndarray:
-    """Surface points within ``distance_voxels`` voxels of a voxel centre of a label (the held
-    region of ``--held-label``; :func:`voxel_distance`).
-
-    Returns
-    -------
-    (m,) bool
-    """
-    return voxel_distance(points, held_mask, spacing, origin, direction) <= float(distance_voxels)
 
 
 # --------------------------------------------------------------------------------------------
@@ -298,14 +253,15 @@ def import_organ(segmentation, out_dir, *, label, held_label=None, held_rule=Non
     origin = direction @ ((lo - centre_ijk) * spacing)
     held_mask = None if held_label is None else data[crop] == held_label
     if held_mask is not None and not held_mask.any():
-        far = _rim(data == held_label) * spacing
-        gap = cKDTree(far).query(_rim(organ) * spacing)[0].min()     # voxel grid, m
+        far = rim_voxels(data == held_label) * spacing
+        gap = cKDTree(far).query(rim_voxels(organ) * spacing)[0].min()     # voxel grid, m
         raise ValueError(f"held label {held_label} touches nothing: its nearest voxel is {1000 * gap:.3g} mm "
                          f"from label {label}'s voxels (held distance {held_distance:g} voxel)")
     t_read = time.perf_counter() - start
 
     start = time.perf_counter()
-    surf = from_volume(mask, spacing, int(coarse_vertices), origin=origin, direction=direction)
+    surf = from_volume(mask, spacing, int(coarse_vertices), origin=origin, direction=direction,
+                       smooth=SMOOTHING)
     t_surfaces = time.perf_counter() - start
     fv, ff = np.asarray(surf.fine.vertices), np.asarray(surf.fine.faces)
     cv, cf = np.asarray(surf.coarse.vertices), np.asarray(surf.coarse.faces)
@@ -362,7 +318,7 @@ def import_organ(segmentation, out_dir, *, label, held_label=None, held_rule=Non
         "mass_kg": round(volume_m3 * material["density"], 6),
         "extent_m": [round(float(e), 6) for e in np.ptp(fv, axis=0)],
         "voxel_spacing_m": [float(s) for s in spacing],
-        "fine": quality_dict(surf.fine_quality),
+        "fine": {**quality_dict(surf.fine_quality), "smooth": SMOOTHING},
         "coarse": quality_dict(surf.coarse_quality),
         "coarse_max_deviation_m": round(surf.max_deviation, 9),
         "fixed": fixed,
@@ -419,7 +375,7 @@ Imported from label {meta['source']['label']} of the segmentation `{meta['source
 
 Regenerate rather than edit.
 
-Pipeline: `mjbem.surfaces.from_volume` (largest component, filled, marching cubes, Taubin
+Pipeline: `mjbem.surfaces.from_volume` (largest component, filled, anti-aliased marching cubes, Taubin
 smoothing, isotropic coarse remesh).
 
 {sizes_table(meta)}

@@ -67,7 +67,7 @@ def _held(meta, surf, volume):
     organ held by a label (``python -m mjbem.models import --held-label``), else from the rule."""
     fixed = meta["fixed"]
     if fixed.get("kind") == "label":
-        from mjbem.organ.importer import held_near_label
+        from mjbem.surfaces.held import held_near_label
 
         if volume["held"] is None:
             raise ValueError(f"{meta['name']}: held by label {fixed['label']} but volume.npz has no held_bits")
@@ -122,7 +122,8 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
     else:
         volume = read_volume_npz(folder / meta["files"]["volume"])
         surf = from_volume(volume["mask"], volume["spacing"], int(coarse_vertices), origin=volume["origin"],
-                           direction=volume["direction"], particle_density=particle_density, seed=seed)
+                           direction=volume["direction"], particle_density=particle_density, seed=seed,
+                           smooth=meta["fine"].get("smooth", "taubin"))
         held = _held(meta, surf, volume)
     if conform_held:
         if "rule" not in meta["fixed"]:

@@ -800,8 +800,14 @@ class Organ:
         """Whether the organ has a render (fine) mesh and a particle -> render map."""
         return self._render_map is not None and self._fine_rest is not None
 
-    def render_vertices(self) -> np.ndarray:
-        """Deformed render (fine) mesh vertices, computed now through the kernel map.
+    def render_vertices(self, particle_positions=None) -> np.ndarray:
+        """Deformed render (fine) mesh vertices through the kernel map.
+
+        Parameters
+        ----------
+        particle_positions : (p, 3) float, optional
+            A snapshot of :attr:`particle_positions` (m) to compute them from (a renderer on
+            another thread); default the positions now.
 
         Returns
         -------
@@ -811,9 +817,11 @@ class Organ:
         if self._render_map is None or self._fine_rest is None:
             raise ValueError("this organ has no render mesh and particle -> render map "
                              "(surfaces.fine and its map, or render_map=...)")
-        if self._settled and not self._loads.any_nonzero():
-            return self._fine_rest.copy()
-        return self._fine_rest + self._render_map @ (self._x - self._rest)
+        if particle_positions is None:
+            if self._settled and not self._loads.any_nonzero():
+                return self._fine_rest.copy()
+            particle_positions = self._x
+        return self._fine_rest + self._render_map @ (particle_positions - self._rest)
 
     @property
     def reaction_force(self) -> np.ndarray:

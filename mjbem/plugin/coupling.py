@@ -27,6 +27,10 @@ MuJoCo only the result. One idea per module:
 - :mod:`~mjbem.plugin.compliance` and :mod:`~mjbem.plugin.solver`: displacements are linear in the
   forces through the organ's own operator ``C = B Xi M B^T``, so the touched points solve a small
   complementarity problem ``A z >= rhs, z >= 0`` by an active set;
+- :mod:`~mjbem.plugin.patch` (opt-in, ``contact="patch"``; the default ``"mask"`` is the
+  paper's pressure mask): the unmasked coarse operator plus the half-space correction of each
+  point's real contact patch (Hertz for curved tools, a punch for flat ones), iterated within
+  the step because a curved tool's patch grows with its force (:meth:`OrganCoupling._solve_patch`);
 - :mod:`~mjbem.plugin.grasp`: tissue squeezed by both jaws of a grasper is held in the grasper's
   frame (bilateral rows of the same solve) until the jaws open; the jaws stop where they took it;
 - :mod:`~mjbem.plugin.wrenches`: instruments with degrees of freedom get the force through
@@ -62,7 +66,7 @@ from typing import NamedTuple
 import numpy as np
 import scipy.sparse as sp
 
-from mjbem.plugin import solve_kernels
+from mjbem.plugin import patch, solve_kernels
 from mjbem.plugin.compliance import MaskedCompliance
 from mjbem.plugin.detection import (
     CONTACT_MARGIN,
@@ -98,6 +102,50 @@ __all__ = [
 
 _EMPTY_INT = np.zeros(0, np.int64)
 _EMPTY_3 = np.zeros((0, 3))
+
+
+#: The contact models (:class:`OrganCoupling`'s ``contact``): the paper's pressure mask, or the
+#: instrument's own patch (:mod:`mjbem.plugin.patch`).
+CONTACTS = ("mask", "patch")
+
+
+def _secant(force, last):
+    """The geom forces behind the next patch radii (:meth:`OrganCoupling._solve_patch`): per
+    geom a secant step in ``log F`` on the map ``F_used -> F_solved``, whose fixed point is the
+    step's answer. Hertz on a half-space has ``log F' = log F / 3 + c`` (rate 1/3, taken when
+    there is no secant yet); the body's compliance in series lowers the rate (the secant's
+    estimate, clipped to [0, 0.5]). The first step is a plain update (the initial radii come
+    from the depth, not from a force). ``last``: (the logs used for this solve, the previous
+    (used, solved) pair or None), or None. Returns (forces, the new ``last``)."""
+    on = force > 0
+    g = np.log(np.where(on, force, 1.0))
+    if last is None:
+        return force, (g, None)
+    x, prev = last
+    rate = np.full(len(g), 1.0 / 3.0)
+    if prev is not None:
+        px, pg = prev
+        dx = x - px
+        ok = np.abs(dx) > 1e-12
+        rate[ok] = np.clip((g[ok] - pg[ok]) / dx[ok], 0.0, 0.5)
+    x_next = np.where(on, (g - rate * x) / (1.0 - rate), g)
+    return np.where(on, np.exp(x_next), 0.0), (x_next, (x, g))
+
+
+def _check_contact(contact: str, organ) -> str:
+    if contact not in CONTACTS:
+        raise ValueError(f"contact must be one of {CONTACTS}, got {contact!r}")
+    if contact == "patch" and getattr(organ, "mask", None) is not None:
+        raise ValueError("contact='patch' replaces the pressure mask: build the organ without one "
+                         "(mask_scale=None)")
+    return contact
+
+
+def _joined_loads(external, particles, forces):
+    """``(particles, forces)`` added to the external loads ``external`` (or None)."""
+    if external is None:
+        return particles, forces
+    return np.concatenate([external[0], particles]), np.concatenate([external[1], forces])
 
 
 class OverdriveWarning(UserWarning):
@@ -166,6 +214,10 @@ class OrganCoupling:
         World-from-organ rotation.
     grasp : bool
         Whether graspers grasp (points squeezed by both jaws follow them).
+    contact : {"mask", "patch"}
+        The contact compliance: ``"mask"`` (default) the organ's own operator with the paper's
+        pressure mask; ``"patch"`` the unmasked operator plus the instruments' own contact
+        patches (:mod:`mjbem.plugin.patch`; the organ must have no mask).
 
     Attributes
     ----------
@@ -196,7 +248,7 @@ class OrganCoupling:
     """
 
     def __init__(self, organ: CoupledOrgan, model, instruments, *, pos=(0.0, 0.0, 0.0), rot=None,
-                 grasp: bool = True):
+                 grasp: bool = True, contact: str = "mask"):
         self.organ = organ
         self.instruments = list(instruments)
         self.pos = np.asarray(pos, dtype=float).reshape(3)
@@ -227,7 +279,8 @@ class OrganCoupling:
             incidence = (np.arange(p + 1, dtype=np.int64), np.arange(p, dtype=np.int64))
             self._target_corners = np.repeat(np.arange(p)[:, None], 3, axis=1)
             self._target_weights = np.tile([1.0, 0.0, 0.0], (p, 1))
-        self.C = MaskedCompliance.of_organ(organ, self.points)
+        self.contact = _check_contact(contact, organ)
+        self.C = self._contact_compliance()
 
         import mujoco
 
@@ -240,6 +293,9 @@ class OrganCoupling:
             [k for k, ins in enumerate(self.instruments) for _ in ins.geoms], dtype=np.int64)
         self._geom_body = np.asarray(model.geom_bodyid[self._geoms], dtype=np.int64)
         self._names = [ins.name for ins in self.instruments]
+        # contact="patch": each geom's patch law (mjbem.plugin.patch.tool_radii)
+        self._geom_patch = (patch.tool_radii(model.geom_type[self._geoms], model.geom_size[self._geoms])
+                            if self.contact == "patch" else None)
 
         edge_max = float(np.max(np.linalg.norm(cv[cf] - cv[np.roll(cf, 1, axis=1)], axis=2)))
         self.detector = ContactDetector(
@@ -272,6 +328,9 @@ class OrganCoupling:
         self._external = None
         self._A_key = None                                  # (points, e) behind the cached A
         self._A = None
+        self._patch_radius = np.zeros(len(self.points))     # contact="patch": a per point, m
+        self._patch_pairs = None                            # ... and its pairs behind the cached A
+        self._grasp_masks = None                            # (gp, ginstr, geom mask, point mask)
         self.stats = {"candidates": 0, "active": 0, "grasped": 0, "iterations": 0,
                       "matrix_reused": False}
 
@@ -354,9 +413,19 @@ class OrganCoupling:
             laps.lap("organ")
         else:
             contacts, grasped = self._update_grasps(model, data, contacts)
-            loads = self._solve_contacts(data, contacts, grasped)
-            laps.lap("solve")
-            self._load_organ(loads)
+            # a grasp letting go: the load it carried, fading, is a known load this step
+            # (mjbem.plugin.grasp: the release), its reaction on the grasper
+            fading, user = self.grasping.fading(), self._external
+            if fading is not None:
+                self._external = _joined_loads(user, fading[0], fading[1])
+            try:
+                loads = self._solve_contacts(data, contacts, grasped)
+                laps.lap("solve")
+                self._load_organ(loads)
+            finally:
+                self._external = user
+            if fading is not None:
+                np.subtract.at(loads.instrument, fading[2], fading[1])
             laps.lap("load")
             self.organ.step(dt)
             laps.lap("organ")
@@ -371,7 +440,7 @@ class OrganCoupling:
     def _follow_material(self) -> None:
         """A new material (its modulus scales the operator): rebuild the contact compliance."""
         if self.C.young_modulus != self.organ.material.young_modulus:
-            self.C = MaskedCompliance.of_organ(self.organ, self.points)
+            self.C = self._contact_compliance()
             self._A_key = None
 
     def _detect_contacts(self, data) -> Contacts:
@@ -394,7 +463,7 @@ class OrganCoupling:
 
     def _untouched(self, contacts: Contacts) -> bool:
         """Nothing touched, held or loaded: an untouched organ costs (almost) nothing."""
-        return (not contacts.points.size and not self.grasping.grasps
+        return (not contacts.points.size and not self.grasping.active
                 and not self.detector.in_contact.size and self._external is None)
 
     def _unload_organ(self, data) -> None:
@@ -413,11 +482,12 @@ class OrganCoupling:
         g = self.grasping
         if g.concerned(contacts.geom):
             g.update(model, data, contacts, self.detector.in_contact, self._held_vertices,
-                     lambda verts: self.to_world(self.point_targets(verts)))
+                     lambda verts: self.to_world(self.point_targets(verts)), self.solution)
         if not g.grasps:
             return contacts, _NOTHING_GRASPED
         gp, gbody, glocal, ginstr = g.held()
-        keep = ~np.isin(self._geom_instrument[contacts.geom], ginstr) & ~np.isin(contacts.points, gp)
+        free_geom, free_point = self._not_grasped(gp, ginstr)
+        keep = free_geom[contacts.geom] & free_point[contacts.points]
         gtarget = self.to_organ(data.xpos[gbody] + np.einsum(
             "gij,gj->gi", data.xmat[gbody].reshape(-1, 3, 3), glocal))
         return contacts.select(keep), _Grasped(gp, gbody, gtarget, ginstr)
@@ -442,8 +512,12 @@ class OrganCoupling:
         iters = 0
         K = np.zeros((6 * len(owners), 6 * len(owners)))
         if len(rhs):
-            A = self._constraint_matrix(point, e)
-            z, Kd, iters, active = solve_contacts(A, rhs, uni, G if dynamic else None, warm=warm)
+            if self._patch is None:
+                A = self._constraint_matrix(point, e)
+                z, Kd, iters, active = solve_contacts(A, rhs, uni, G if dynamic else None, warm=warm)
+            else:
+                z, Kd, iters, active = self._solve_patch(point, e, rhs, uni, G if dynamic else None,
+                                                         warm, cgeom)
             if dynamic:
                 K = Kd
             ac = active[: len(cand)]
@@ -524,6 +598,21 @@ class OrganCoupling:
         t = self.organ.particle_targets
         return t[: self._n_coarse] if self._refined else t
 
+    def _not_grasped(self, gp, ginstr):
+        """Masks over geom slots (of instruments not grasping) and contact points (not
+        grasped), for the grasped arrays ``gp``, ``ginstr`` (:meth:`Grasping.held`: the same
+        arrays while the grasps last, so the masks are built once per capture or release)."""
+        cached = self._grasp_masks
+        if cached is not None and cached[0] is gp and cached[1] is ginstr:
+            return cached[2], cached[3]
+        grasping = np.zeros(len(self.instruments), bool)
+        grasping[ginstr] = True
+        free_point = np.ones(len(self.points), bool)
+        free_point[gp] = False
+        free_geom = ~grasping[self._geom_instrument]
+        self._grasp_masks = (gp, ginstr, free_geom, free_point)
+        return free_geom, free_point
+
     def _held_vertices(self, points) -> np.ndarray:
         """The free points a grasp holds for loaded points: the coarse vertices of their faces
         (refined points), or the points themselves."""
@@ -545,6 +634,63 @@ class OrganCoupling:
         self._A_key = (points, e)
         self.stats["matrix_reused"] = False
         return self._A
+
+    def _contact_compliance(self) -> MaskedCompliance:
+        """The contact solve's operator: the organ's own (masked) one, or for
+        ``contact="patch"`` the unmasked coarse operator with its sub-element correction
+        (:class:`mjbem.plugin.patch.PatchCorrection`, :attr:`_patch`)."""
+        organ = self.organ
+        if self.contact == "mask":
+            self._patch = None
+            return MaskedCompliance.of_organ(organ, self.points)
+        C = MaskedCompliance(organ.compliance, self.points)
+        surfaces = organ.surfaces
+        self._patch = patch.PatchCorrection(
+            surfaces.coarse.vertices, surfaces.coarse.faces, self.points, C._weights,
+            organ.material.young_modulus, organ.material.poisson_ratio)
+        return C
+
+    def _solve_patch(self, point, e, rhs, uni, G, warm, cgeom):
+        """``contact="patch"``: the contact solve on the coarse operator plus the sub-element
+        correction of the instruments' patches (:mod:`mjbem.plugin.patch`), iterated within
+        the step because a curved tool's patch grows with its force: solve, update the
+        patch radius of each geom's points from the geom's force, re-solve, until the forces change by less than
+        :data:`~mjbem.plugin.patch.FORCE_RTOL` (at most
+        :data:`~mjbem.plugin.patch.MAX_ITERATIONS`). Grasped (bilateral) rows keep the
+        coarse operator. Returns what :func:`solve_contacts` returns (iterations summed)."""
+        A0 = self._constraint_matrix(point, e)
+        nc = len(cgeom)
+        pts = point[:nc]
+        if (not self.stats["matrix_reused"] or self._patch_pairs is None
+                or self._patch_pairs.r.shape[0] != nc):
+            self._patch_pairs = self._patch.prepare(pts, e[:nc])
+        kind, tool = self._geom_patch[0][cgeom], self._geom_patch[1][cgeom]
+        a = self._patch_radius[pts]
+        new = ~(a > 0)
+        a = np.where(new, self._patch.initial_radius(kind, tool, rhs[:nc]), a)
+        a = np.maximum(a, self._patch.min_radius)
+        iters, last = 0, None
+        for k in range(patch.MAX_ITERATIONS):
+            A = A0.copy()
+            A[:nc, :nc] += self._patch.matrix(pts, e[:nc], kind, a, self._patch_pairs)
+            z, K, it, active = solve_contacts(A, rhs, uni, G, warm=warm)
+            iters += it
+            warm = active
+            # a ~ F^(1/3): a relative change of FORCE_RTOL / 3 in a is FORCE_RTOL in F
+            # a curved tool's patch is one Hertz patch: its radius from the geom's whole force
+            geom_force = np.bincount(cgeom, np.maximum(z[:nc], 0.0), minlength=cgeom.max() + 1)
+            geom_force, last = _secant(geom_force, last)
+            a_new = self._patch.radius(pts, kind, tool, geom_force[cgeom])
+            on = z[:nc] > 0
+            done = not on.any() or np.max(np.abs(a_new[on] - a[on]) / a[on]) <= patch.FORCE_RTOL / 3
+            a = a_new
+            if done:
+                break
+        self.stats["patch_iterations"] = k + 1
+        self._patch_radius[:] = 0.0
+        on = z[:nc] > 0
+        self._patch_radius[pts[on]] = a[on]
+        return z, K, iters, active
 
     def _external_displacement(self, ids) -> np.ndarray:
         """Displacement (m, organ frame) of contact points ``ids`` due to the external loads."""

@@ -32,6 +32,10 @@ Organ keys (all but ``model`` optional):
     Material overrides (SI; see :class:`mjbem.organ.material.Material`); default: the model's preset.
 ``mask_scale``
     The pressure mask's scale (default :data:`mjbem.constants.DEFAULT_MASK_SCALE`, 0.02).
+``contact``
+    ``mask`` (default: the paper's pressure mask sets the loaded area) or ``patch`` (opt-in:
+    the unmasked operator plus the instrument's own contact patch, :mod:`mjbem.plugin.patch`;
+    the organ is built without the mask, and ``mask_scale`` may not be given with it).
 ``coarse_vertices``, ``particle_density``
     Resolution of the physics mesh and particles (default: the model's stored mesh, 1).
 ``rgba``
@@ -81,7 +85,7 @@ from mjbem.plugin.coupling import OrganCoupling
 from mjbem.plugin.geometry import check_contact_geom
 from mjbem.plugin.instruments import Instrument, InstrumentInputs
 
-__all__ = ["load_scene", "spec_from_file", "ScenePlugin", "OrganEntry", "InstrumentEntry",
+__all__ = ["load_scene", "spec_from_file", "spec_from_string", "ScenePlugin", "OrganEntry", "InstrumentEntry",
            "parse_scene", "ORGAN_PREFIX", "INSTRUMENT_PREFIX"]
 
 ORGAN_PREFIX = "mjbem:organ:"
@@ -100,7 +104,8 @@ class OrganEntry:
     quat: tuple = (1.0, 0.0, 0.0, 0.0)
     instruments: tuple | None = None
     material: dict = dataclasses.field(default_factory=dict)
-    mask_scale: float = DEFAULT_MASK_SCALE
+    mask_scale: float | None = DEFAULT_MASK_SCALE
+    contact: str = "mask"
     coarse_vertices: int | None = None
     particle_density: float = 1.0
     rgba: tuple = _DEFAULT_RGBA
@@ -155,7 +160,7 @@ def parse_scene(spec):
     instruments : dict of str -> InstrumentEntry
     """
     organs, instruments = [], {}
-    known = {"model", "pos", "quat", "euler", "instruments", "mask_scale", "coarse_vertices",
+    known = {"model", "pos", "quat", "euler", "instruments", "mask_scale", "contact", "coarse_vertices",
              "particle_density", "rgba", *_MATERIAL_KEYS}
     for text in spec.texts:
         # an entry that came in through <attach prefix="P"> is named P + "mjbem:...": its body
@@ -185,6 +190,15 @@ def parse_scene(spec):
                     entry.material[key] = _floats(text.name, key, kv[key], 1)[0]
             if "mask_scale" in kv:
                 entry.mask_scale = _floats(text.name, "mask_scale", kv["mask_scale"], 1)[0]
+            if "contact" in kv:
+                if kv["contact"] not in ("mask", "patch"):
+                    raise ValueError(f"{text.name}: contact must be mask or patch, got {kv['contact']!r}")
+                if kv["contact"] == "patch" and "mask_scale" in kv:
+                    raise ValueError(f"{text.name}: contact=patch replaces the pressure mask; "
+                                     "drop mask_scale")
+                entry.contact = kv["contact"]
+                if entry.contact == "patch":
+                    entry.mask_scale = None
             if "coarse_vertices" in kv:
                 entry.coarse_vertices = int(kv["coarse_vertices"])
             if "particle_density" in kv:
@@ -464,36 +478,72 @@ class ScenePlugin:
         return changed
 
     def _write_render_mesh(self, h) -> None:
-        """The organ's deformed render vertices and their normals, into the model's mesh
-        (in the mesh geom's frame: the compiler may have re-centred the mesh)."""
-        m = self.model
+        """The organ's deformed render vertices and their normals, into the model's mesh."""
+        self._commit_render_mesh(h, *self._render_mesh(h))
+
+    def _render_mesh(self, h, particle_positions=None):
+        """Render vertices and normals (or None) of organ ``h`` for particle positions (default:
+        now), in the mesh geom's frame (the compiler may have re-centred the mesh)."""
         if h.render_transform is None:
             # organ frame -> geom frame: world = x rot^T + pos; local = (world - gpos) Rg
             Rg = self.data.geom_xmat[h.geom_id].reshape(3, 3)
             c = h.coupling
             h.render_transform = (c.rot.T @ Rg, (c.pos - self.data.geom_xpos[h.geom_id]) @ Rg)
         M, t = h.render_transform
-        local = h.organ.render_vertices() @ M + t
+        local = h.organ.render_vertices(particle_positions) @ M + t
+        return local, _vertex_normals(self.model, h.mesh_id, local, h)
+
+    def _commit_render_mesh(self, h, local, normals) -> None:
+        m = self.model
         adr = int(m.mesh_vertadr[h.mesh_id])
-        n = int(m.mesh_vertnum[h.mesh_id])
-        m.mesh_vert[adr : adr + n] = local
-        _update_normals(m, h.mesh_id, local, h)
+        m.mesh_vert[adr : adr + len(local)] = local
+        if normals is not None:
+            nadr = int(m.mesh_normaladr[h.mesh_id])
+            m.mesh_normal[nadr : nadr + len(normals)] = normals
+
+    def render_snapshot(self, versions: dict):
+        """The render meshes of the organs that moved since ``versions`` (organ name -> the
+        version last handed out; updated here), for a renderer on another thread.
+
+        Takes a copy of their particle positions now (cheap, on the stepping thread) and
+        returns a ``job``: called on the rendering thread, it computes the deformed render
+        vertices and normals from that copy and returns a ``commit`` that writes them into the
+        model (call it under the lock the renderer reads the model with) and returns the mesh
+        ids to upload. None when no organ moved.
+        """
+        items = []
+        for h in self.organs.values():
+            if h.mesh_id < 0 or versions.get(h.name) == h.version:
+                continue
+            items.append((h, np.array(h.organ.particle_positions, dtype=float)))
+            versions[h.name] = h.version
+        if not items:
+            return None
+
+        def job():
+            meshes = [(h, *self._render_mesh(h, x)) for h, x in items]
+
+            def commit():
+                for h, local, normals in meshes:
+                    self._commit_render_mesh(h, local, normals)
+                return [h.mesh_id for h, _, _ in meshes]
+            return commit
+        return job
 
 
-def _update_normals(model, mesh_id, vertices, cache=None) -> None:
-    """Recompute per-vertex normals (area-weighted face normals summed at their corners) when
-    the compiler stored one normal per vertex. The face -> vertex sum is a sparse product with
-    an incidence matrix built once (kept on ``cache``, an organ handle)."""
+def _vertex_normals(model, mesh_id, vertices, cache=None):
+    """Per-vertex normals (area-weighted face normals summed at their corners) when the compiler
+    stored one normal per vertex, else None. The face -> vertex sum is a sparse product with an
+    incidence matrix built once (kept on ``cache``, an organ handle)."""
     import scipy.sparse as sp
 
-    nadr = int(model.mesh_normaladr[mesh_id])
     nnum = int(model.mesh_normalnum[mesh_id])
     if nnum != len(vertices):
-        return
-    fadr = int(model.mesh_faceadr[mesh_id])
-    fnum = int(model.mesh_facenum[mesh_id])
+        return None
     S = getattr(cache, "normal_matrix", None)
     if S is None:
+        fadr = int(model.mesh_faceadr[mesh_id])
+        fnum = int(model.mesh_facenum[mesh_id])
         faces = np.asarray(model.mesh_face[fadr : fadr + fnum], dtype=np.int64)
         S = sp.csr_matrix((np.ones(3 * fnum), (faces.ravel(), np.repeat(np.arange(fnum), 3))),
                           shape=(nnum, fnum))
@@ -504,7 +554,7 @@ def _update_normals(model, mesh_id, vertices, cache=None) -> None:
     a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
     nrm = incidence @ np.cross(b - a, c - a)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), TINY)
-    model.mesh_normal[nadr : nadr + nnum] = nrm
+    return nrm
 
 
 # --------------------------------------------------------------------------------------------
@@ -549,6 +599,20 @@ def spec_from_file(path):
 
     with _no_empty_prefix_warning():
         return mujoco.MjSpec.from_file(str(path))
+
+
+def spec_from_string(xml: str):
+    """``mujoco.MjSpec.from_string`` for a scene: without the empty-prefix attach warning."""
+    import mujoco
+
+    with _no_empty_prefix_warning():
+        return mujoco.MjSpec.from_string(xml)
+
+
+def quiet_compile(spec):
+    """``spec.compile()`` without the empty-prefix attach warning."""
+    with _no_empty_prefix_warning():
+        return spec.compile()
 
 
 def load_scene(path, *, organs: dict | None = None):
@@ -643,8 +707,7 @@ def load_scene(path, *, organs: dict | None = None):
             s.datatype = mujoco.mjtDataType.mjDATATYPE_REAL
         built.append((e, organ, R, pos, names, has_render, n))
 
-    with _no_empty_prefix_warning():
-        model = spec.compile()
+    model = quiet_compile(spec)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     handles = []
@@ -658,7 +721,7 @@ def load_scene(path, *, organs: dict | None = None):
                 jaws = tuple(int(spec.body(b).id) for b in ie.jaws)
             instruments.append(Instrument(name=nm, geoms=np.asarray(gids, np.int64), jaws=jaws,
                                           root=int(spec.body(ie.body).id)))
-        coupling = OrganCoupling(organ, model, instruments, pos=pos, rot=R)
+        coupling = OrganCoupling(organ, model, instruments, pos=pos, rot=R, contact=e.contact)
         flex = FlexSurface(model, f"mjbem_{e.name}_surface")
         if flex.n != n:
             raise RuntimeError(f"flex of {e.name} has {flex.n} vertices, expected {n}")

@@ -77,15 +77,57 @@ def capacitance(unit, position, corners, weights, points, dirs, inv_E, vmark, vs
 
 
 @njit(cache=True)
+def lu_solve(A, b):
+    """``A^-1 b`` by Gaussian elimination with partial pivoting (the few active constraints of a
+    step: a hand-written solve compiles in a fraction of the time numba's LAPACK binding takes).
+    Returns ``(x, ok)``; ``ok`` is False on an exactly zero pivot."""
+    n = b.shape[0]
+    M = A.copy()
+    x = b.copy()
+    for k in range(n):
+        p = k
+        big = abs(M[k, k])
+        for i in range(k + 1, n):
+            if abs(M[i, k]) > big:
+                big, p = abs(M[i, k]), i
+        if big == 0.0:
+            return x, False
+        if p != k:
+            for j in range(n):
+                M[k, j], M[p, j] = M[p, j], M[k, j]
+            x[k], x[p] = x[p], x[k]
+        inv = 1.0 / M[k, k]
+        for i in range(k + 1, n):
+            f = M[i, k] * inv
+            if f != 0.0:
+                for j in range(k + 1, n):
+                    M[i, j] -= f * M[k, j]
+                x[i] -= f * x[k]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for j in range(i + 1, n):
+            s -= M[i, j] * x[j]
+        x[i] = s / M[i, i]
+    return x, True
+
+
+@njit(cache=True)
+def pinv_solve(A, b, rtol):
+    """The minimum-norm least-squares ``A^+ b``, singular values below ``rtol`` of the largest
+    dropped: from the eigenvectors of ``A^T A`` (eigenvalues ``sigma^2``)."""
+    w, V = np.linalg.eigh(A.T @ A)
+    cut = rtol * rtol * max(w.max(), TINY)
+    y = V.T @ (A.T @ b)
+    for i in range(w.shape[0]):
+        y[i] = y[i] / w[i] if w[i] > cut else 0.0
+    return V @ y
+
+
+@njit(cache=True)
 def solve_small(A, b, rtol):
     """``A^-1 b``, or the minimum-norm least-squares answer (singular values below
     ``rtol`` of the largest dropped) when ``A`` is (nearly) singular (:data:`mjbem.plugin.solver.RANK_RTOL`)."""
-    ok = True
-    try:
-        x = np.linalg.solve(A, b)
-    except Exception:  # singular
-        ok = False
-        x = np.zeros_like(b)
+    x, ok = lu_solve(A, b)
     if ok:
         big = 0.0
         for i in range(x.shape[0]):
@@ -101,7 +143,7 @@ def solve_small(A, b, rtol):
             dmin = min(dmin, abs(A[i, i]))
         if big <= 1e3 * (bmax / max(dmin, TINY)):
             return x
-    return np.linalg.lstsq(A, b, rtol)[0]
+    return pinv_solve(A, b, rtol)
 
 
 @njit(cache=True)

@@ -74,17 +74,29 @@ class BodyWrenches:
     def __init__(self, model, pos, rot):
         self.pos, self.rot = pos, rot
         self.body_dofs = np.array([has_dofs(model, b) for b in range(model.nbody)], dtype=bool)
+        self._block_cache = {}        # owners with dofs -> (rot, K rows, kron(I, rot))
         self.reset()
 
     def reset(self) -> None:
         self.bodies = _EMPTY_INT
         self.applied = np.zeros((0, 6))
 
+    def _blocks(self, dyn):
+        """The rows of ``K`` of the owners ``dyn`` (indices into this step's owners) and
+        ``kron(I_2n, R)`` (organ -> world per 3-vector of their n wrenches), built once per
+        ``dyn`` (the per-step path)."""
+        key = dyn.tobytes()
+        hit = self._block_cache.get(key)
+        if hit is None or hit[0] is not self.rot:
+            dofs = (6 * dyn[:, None] + np.arange(6)).ravel()
+            hit = self._block_cache[key] = (self.rot, dofs, np.kron(np.eye(2 * len(dyn)), self.rot))
+        return hit[1], hit[2]
+
     def remove(self, data) -> None:
         """Take the last step's contribution out of ``xfrc_applied`` (users may set their own
         too)."""
         if self.bodies.size:
-            np.subtract.at(data.xfrc_applied, self.bodies, self.applied)
+            data.xfrc_applied[self.bodies] -= self.applied     # distinct bodies (sorted owners)
             self.reset()
 
     def apply(self, model, data, owners, f_pts, f_org, f_owner, K, dt, targets) -> None:
@@ -119,8 +131,8 @@ class BodyWrenches:
         np.add.at(force, f_owner, -f_org)
         arm = targets(f_pts) - ((data.xipos[owners] - self.pos) @ R)[f_owner]
         torque = np.zeros((len(owners), 3))
-        np.add.at(torque, f_owner, np.cross(arm, -f_org))
-        wrench = np.c_[force @ R.T, torque @ R.T][dyn].ravel()
+        np.add.at(torque, f_owner, _cross(arm, -f_org))
+        wrench = np.concatenate((force @ R.T, torque @ R.T), axis=1)[dyn].ravel()
         nv = model.nv
         J = np.zeros((6 * len(dyn), nv))
         for r, b in enumerate(bodies):
@@ -135,13 +147,24 @@ class BodyWrenches:
         mujoco.mj_fwdActuation(model, data)
         mujoco.mj_fwdAcceleration(model, data)
         a_other = J @ data.qacc_smooth
-        dofs = (6 * dyn[:, None] + np.arange(6)).ravel()
-        Rb = np.kron(np.eye(2 * len(dyn)), R)              # organ -> world, per 3-vector
+        dofs, Rb = self._blocks(dyn)                       # Rb: organ -> world, per 3-vector
         Kw = Rb @ K[np.ix_(dofs, dofs)] @ Rb.T
         applied = implicit_forces(wrench, Kw, A, v, dt, a_other).reshape(-1, 6)
         self.applied = applied
         self.bodies = bodies
-        np.add.at(data.xfrc_applied, bodies, applied)
+        data.xfrc_applied[bodies] += applied                # distinct bodies (sorted owners)
+
+
+def _cross(a, b):
+    """``np.cross`` of (k, 3) arrays, the same products and differences without its
+    broadcasting set-up (the per-step path)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
+    return out
 
 
 def has_dofs(model, body) -> bool:

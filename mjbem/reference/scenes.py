@@ -28,7 +28,7 @@ from mjbem.surfaces.interp import kernel_map
 from mjbem.organ.material import Material
 from mjbem.models import MODELS_DIR
 from mjbem.organ.organ import Organ
-from mjbem.plugin.scene import load_scene
+from mjbem.plugin.scene import load_scene, spec_from_string
 from mjbem.surfaces.shapes import organ_like
 
 __all__ = [
@@ -238,13 +238,13 @@ def probe_scene(organ, template, dt, at, height=0.005, integrator=None, **kw):
     the template's; ``None`` keeps it. Returns ``(model, data, plugin)``."""
     x, y, z = at
     xml = template.format(dt=dt, x=x, y=y, z=z + PROBE_RADIUS + height, r=PROBE_RADIUS, **kw)
-    spec = _with_integrator(mujoco.MjSpec.from_string(xml), integrator)
+    spec = _with_integrator(spec_from_string(xml), integrator)
     return load_scene(spec, organs={"organ": organ})
 
 
 def grasper_scene(organ, dt, integrator=None):
     """The grasper of ``models/instruments`` beside ``organ`` (see :data:`GRASPER_SCENE`)."""
-    spec = mujoco.MjSpec.from_string(GRASPER_SCENE.format(dt=dt, file=GRASPER_FILE))
+    spec = spec_from_string(GRASPER_SCENE.format(dt=dt, file=GRASPER_FILE))
     return load_scene(_with_integrator(spec, integrator), organs={"organ": organ})
 
 

@@ -213,10 +213,11 @@ def from_volume(
     smooth : {"taubin", "antialias", "none"}
         How the fine render mesh is made smooth (:func:`mjbem.surfaces.volume.smooth_surface`,
         whose module notes give the method and its measured figures). ``"antialias"``: no voxel
-        staircase (the mask anti-aliased by a twiced Gaussian before marching cubes, then
-        Taubin smoothing held within 0.45 voxel of the segmentation boundary and a volume
-        correction): the volume is the voxel volume (to ~1e-5), every vertex within half a voxel
-        of the boundary, the face normals 3x closer to the true surface's than ``"taubin"``'s.
+        staircase (the mask anti-aliased by a twiced Gaussian, held at the voxel centres, before
+        marching cubes; then Taubin smoothing held within 0.45 voxel of the segmentation
+        boundary, a volume correction and an exact half-voxel guard): the volume is the voxel
+        volume (to ~1e-5), every vertex within half a voxel of the boundary, the face normals
+        2-3x closer to the true surface's than ``"taubin"``'s; ~1 s more on the shipped liver.
         ``"taubin"`` (default): marching cubes of the binary mask and unconstrained Taubin
         smoothing, how the shipped ``models/`` were built (the staircase shows as lumps); it
         stays the default while :func:`mjbem.models.load` rebuilds other resolutions of the

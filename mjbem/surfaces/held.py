@@ -9,8 +9,11 @@ rule's signed level set (:func:`level_set`, which the conforming meshes of
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
 
-__all__ = ["fixed_vertices", "held_points", "level_set"]
+__all__ = ["fixed_vertices", "held_points", "level_set", "voxel_distance", "held_near_label",
+           "rim_voxels"]
 
 
 def fixed_vertices(vertices, faces, rule) -> np.ndarray:
@@ -109,3 +112,63 @@ def level_set(points, normals, rule, normal_scale: float = 1.0) -> np.ndarray:
             g = np.maximum(g, normal_scale * (float(region.get("min_cos", 0.0)) - c))
         phi = np.minimum(phi, g)
     return phi
+
+
+# --------------------------------------------------------------------------------------------
+# a held region given as a label of the segmentation (the surface that touches it)
+# --------------------------------------------------------------------------------------------
+
+#: Face neighbours in a voxel grid.
+_FACE_NEIGHBOURS = ndimage.generate_binary_structure(3, 1)
+
+
+def rim_voxels(mask) -> np.ndarray:
+    """Voxel indices (k, 3) of ``mask`` with a face neighbour outside it: the only voxels that can
+    be nearest to a point outside the label."""
+    mask = np.asarray(mask, dtype=bool)
+    return np.argwhere(mask & ~ndimage.binary_erosion(mask, structure=_FACE_NEIGHBOURS, border_value=0))
+
+
+def _to_index(points, spacing, origin, direction) -> np.ndarray:
+    """Continuous voxel indices of points (the inverse of ``origin + direction @ (ijk * spacing)``)."""
+    rot = np.eye(3) if direction is None else np.asarray(direction, dtype=float)
+    offset = np.asarray(points, dtype=float) - np.asarray(origin, dtype=float)
+    return (offset @ rot) / np.asarray(spacing, dtype=float)
+
+
+def voxel_distance(points, held_mask, spacing, origin, direction) -> np.ndarray:
+    """Distance of points to the nearest voxel centre of a label, in voxels (measured in voxel
+    index space: one voxel along each axis whatever its size in metres).
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        Points (m) in the grid's frame.
+    held_mask : (n0, n1, n2) bool
+        The label's voxels (``volume.npz``'s ``held_bits``).
+    spacing, origin : (3,) float
+        The grid's voxel size and the centre of voxel ``(0, 0, 0)`` (m).
+    direction : (3, 3) float or None
+        Directions of the array axes (columns); None: the identity.
+
+    Returns
+    -------
+    (m,) float
+        ``inf`` where the label has no voxel.
+    """
+    rim = rim_voxels(held_mask)
+    ijk = _to_index(points, spacing, origin, direction)
+    if len(rim) == 0:
+        return np.full(len(ijk), np.inf)
+    return cKDTree(rim.astype(float)).query(ijk)[0]
+
+
+def held_near_label(points, held_mask, spacing, origin, direction, distance_voxels) -> np.ndarray:
+    """Surface points within ``distance_voxels`` voxels of a voxel centre of a label (the held
+    region of ``--held-label``; :func:`voxel_distance`).
+
+    Returns
+    -------
+    (m,) bool
+    """
+    return voxel_distance(points, held_mask, spacing, origin, direction) <= float(distance_voxels)
