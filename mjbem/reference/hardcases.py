@@ -167,23 +167,16 @@ def _geoms(model, data, coupling, instrument=0):
 
 
 def _depth(kind, size, pos, R, pts):
-    """(m,) depth of points inside a sphere, capsule, ellipsoid or box geom (m; <= 0 outside)."""
+    """(m,) depth of points inside a sphere, capsule or box geom (m; <= 0 outside)."""
     q = (pts - pos) @ R
     if kind == 2:
         return size[0] - np.linalg.norm(q, axis=1)
     if kind == 3:
         z = np.clip(q[:, 2], -size[1], size[1])
         return size[0] - np.sqrt(q[:, 0] ** 2 + q[:, 1] ** 2 + (q[:, 2] - z) ** 2)
-    if kind == 4:      # ellipsoid: the first-order distance (1 - rho) / |grad rho|, rho = |q / size|
-        rho = np.linalg.norm(q / size[:3], axis=1)
-        grad = np.linalg.norm(q / size[:3] ** 2, axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            d = np.where(grad > 0, (1.0 - rho) * rho / grad, size[:3].min())
-        return np.minimum(d, size[:3].min())
     if kind == 6:
         return np.min(size - np.abs(q), axis=1)
-    raise ValueError("penetration is measured for spheres, capsules, ellipsoids and boxes, not "
-                     f"type {kind}")
+    raise ValueError(f"penetration is measured for spheres, capsules and boxes, not type {kind}")
 
 
 def _penetration(geoms, pts) -> float:
