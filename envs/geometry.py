@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mjbem.constants import TINY
+
 __all__ = ["ray_triangles", "segment_blocked", "drop_onto_surface", "polyline_closest"]
 
 #: Rays are tested from this distance (m) past their origin and stop this much short of their
@@ -114,10 +116,10 @@ def polyline_closest(points, point):
     a, b = P[:-1], P[1:]
     ab = b - a
     L2 = np.einsum("ij,ij->i", ab, ab)
-    s = np.clip(np.einsum("ij,ij->i", np.asarray(point) - a, ab) / np.maximum(L2, 1e-300), 0.0, 1.0)
+    s = np.clip(np.einsum("ij,ij->i", np.asarray(point) - a, ab) / np.maximum(L2, TINY), 0.0, 1.0)
     c = a + s[:, None] * ab
     dist = np.linalg.norm(c - point, axis=1)
     i = int(np.argmin(dist))
     seg = np.sqrt(L2)
     arc = float(seg[:i].sum() + s[i] * seg[i])
-    return float(dist[i]), arc, c[i], ab[i] / max(seg[i], 1e-300)
+    return float(dist[i]), arc, c[i], ab[i] / max(seg[i], TINY)

@@ -33,6 +33,8 @@ import dataclasses
 
 import numpy as np
 
+from mjbem.constants import TINY
+
 from .base import (OrganEnv, OrganEnvOptions, SafetyReward, VelocityInstrument, _pair, _positive,
                    reward_weights)
 from .geometry import drop_onto_surface, polyline_closest
@@ -170,7 +172,7 @@ class TraceForceEnv(OrganEnv):
         s = min(arc + self.look_ahead, t["length"])
         cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(t["contact"], axis=0), axis=1))]
         k = int(np.clip(np.searchsorted(cum, s) - 1, 0, len(cum) - 2))
-        w = (s - cum[k]) / max(cum[k + 1] - cum[k], 1e-300)
+        w = (s - cum[k]) / max(cum[k + 1] - cum[k], TINY)
         ahead = (1 - w) * t["contact"][k] + w * t["contact"][k + 1]
         normal = t["normals"][k]
         return ahead, tangent, normal
