@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mjbem.compiling import CompileWatch
 from mjbem.organ.sites import grasp_site
 
 __all__ = ["Script", "run_press_and_grasp"]
@@ -178,42 +179,6 @@ class Script:
                 self._to("done", t)
 
 
-class CompileWatch:
-    """Seconds numba holds its compiler lock (compiling, or loading a kernel from its cache) while
-    the block runs, from numba's ``numba:compiler_lock`` events: the steps that compiled are
-    told apart from the steady state."""
-
-    def __init__(self):
-        self.seconds = 0.0
-        self._depth = 0
-        self._start = 0.0
-
-    def on_start(self, event):
-        if self._depth == 0:
-            self._start = time.perf_counter()
-        self._depth += 1
-
-    def on_end(self, event):
-        self._depth -= 1
-        if self._depth == 0:
-            self.seconds += time.perf_counter() - self._start
-
-    def __enter__(self):
-        from numba.core import event
-
-        self._listener = type("_Listener", (event.Listener,),
-                              {"on_start": lambda _, e: self.on_start(e),
-                               "on_end": lambda _, e: self.on_end(e)})()
-        event.register("numba:compiler_lock", self._listener)
-        return self
-
-    def __exit__(self, *exc):
-        from numba.core import event
-
-        event.unregister("numba:compiler_lock", self._listener)
-        return False
-
-
 def _summary(name, values_s):
     v = np.asarray(values_s) * 1e6
     return f"  {name}: median {np.median(v):.0f} us, p90 {np.percentile(v, 90):.0f} us, max {v.max():.0f} us"
@@ -287,7 +252,7 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
             letting_go.append(bool(coupling.grasping.releasing))
             if renderer is not None and k % frame_every == 0:
                 plugin.update_render_mesh(renderer)
-                renderer.update_scene(data, camera="overview")
+                renderer.update_scene(data, camera="laparoscope")
                 frames.append(renderer.render().copy())
             k += 1
     wall = time.perf_counter() - wall0

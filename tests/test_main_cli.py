@@ -56,7 +56,7 @@ def test_help_reads():
 def test_compile_watch_counts_what_numba_compiles():
     from numba import njit
 
-    from mjbem.episode import CompileWatch
+    from mjbem.compiling import CompileWatch
 
     @njit
     def fresh(x):               # a new function: compiled inside the block, not before

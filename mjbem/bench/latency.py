@@ -324,15 +324,17 @@ CYCLES = {"press": PressCycle, "grasp": GraspCycle, "strike": StrikeCycle}
 
 
 class _InsideStep:
-    """Numba compilations and Python garbage collections, in seconds, while a block runs
-    (listeners installed for the whole measurement; :meth:`take` reads and clears them)."""
+    """Numba compilations (:class:`mjbem.compiling.CompileWatch`) and Python garbage
+    collections, in seconds, while a block runs (listeners installed for the whole measurement;
+    :meth:`take` reads and clears them)."""
 
     def __init__(self):
-        self.compile_s = 0.0
+        from mjbem.compiling import CompileWatch
+
+        self._compiles = CompileWatch()
+        self._compiled = 0.0
         self.gc_s = 0.0
         self.gc_gen = -1
-        self._c_depth = 0
-        self._c_start = 0.0
         self._g_start = 0.0
 
     def _gc(self, phase, info):
@@ -344,39 +346,19 @@ class _InsideStep:
 
     def __enter__(self):
         gc.callbacks.append(self._gc)
-        try:
-            from numba.core import event
-
-            outer = self
-
-            class _Listener(event.Listener):
-                def on_start(self, e):
-                    if outer._c_depth == 0:
-                        outer._c_start = time.perf_counter()
-                    outer._c_depth += 1
-
-                def on_end(self, e):
-                    outer._c_depth -= 1
-                    if outer._c_depth == 0:
-                        outer.compile_s += time.perf_counter() - outer._c_start
-
-            self._listener = _Listener()
-            event.register("numba:compiler_lock", self._listener)
-        except ImportError:                     # pragma: no cover - numba is a dependency
-            self._listener = None
+        self._compiles.__enter__()
         return self
 
     def __exit__(self, *exc):
         gc.callbacks.remove(self._gc)
-        if self._listener is not None:
-            from numba.core import event
-
-            event.unregister("numba:compiler_lock", self._listener)
+        self._compiles.__exit__(*exc)
         return False
 
     def take(self):
-        out = (self.compile_s, self.gc_s, self.gc_gen)
-        self.compile_s, self.gc_s, self.gc_gen = 0.0, 0.0, -1
+        compile_s = self._compiles.seconds - self._compiled
+        self._compiled = self._compiles.seconds
+        out = (compile_s, self.gc_s, self.gc_gen)
+        self.gc_s, self.gc_gen = 0.0, -1
         return out
 
 

@@ -49,6 +49,8 @@ class MaskedCompliance:
         self._dof = 3 * np.maximum(pos, 0)[:, :, None] + np.arange(3)   # (p, 3 corners, 3)
         #: (p,) bool: points entirely on held vertices (no compliance: they cannot move)
         self.held = ~(self._weights > 0).any(axis=1)
+        #: (p, 3) float: the points' barycentric weights, zero on held corners (what moves)
+        self.free_weights = self._weights
         self._corners = np.ascontiguousarray(points.corners, dtype=np.int64)
         self._vmark = np.zeros(len(fixed), np.int64)     # scratch of the compiled gather
         self._vslot = np.zeros(len(fixed), np.int64)

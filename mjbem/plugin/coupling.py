@@ -135,7 +135,7 @@ def _secant(force, last):
 def _check_contact(contact: str, organ) -> str:
     if contact not in CONTACTS:
         raise ValueError(f"contact must be one of {CONTACTS}, got {contact!r}")
-    if contact == "patch" and getattr(organ, "mask", None) is not None:
+    if contact == "patch" and organ.mask is not None:
         raise ValueError("contact='patch' replaces the pressure mask: build the organ without one "
                          "(mask_scale=None)")
     return contact
@@ -646,7 +646,7 @@ class OrganCoupling:
         C = MaskedCompliance(organ.compliance, self.points)
         surfaces = organ.surfaces
         self._patch = patch.PatchCorrection(
-            surfaces.coarse.vertices, surfaces.coarse.faces, self.points, C._weights,
+            surfaces.coarse.vertices, surfaces.coarse.faces, self.points, C.free_weights,
             organ.material.young_modulus, organ.material.poisson_ratio)
         return C
 

@@ -238,18 +238,7 @@ def largest_component_filled(solid: np.ndarray) -> np.ndarray:
 
 def marching_cubes(solid, spacing, origin, direction=None):
     """Outward-oriented marching-cubes surface of a boolean volume (level 0.5), in metres."""
-    measure = require("skimage.measure", "image")
-    padded = np.pad(solid.astype(np.float32), 1)
-    vertices, faces, _, _ = measure.marching_cubes(padded, level=0.5, spacing=tuple(spacing),
-                                                   allow_degenerate=False)
-    vertices = vertices.astype(np.float64) - spacing  # undo the padding
-    if direction is not None:
-        vertices = vertices @ np.asarray(direction).T
-    vertices += origin
-    faces = faces.astype(np.int64)
-    if signed_volume(vertices, faces) < 0.0:
-        faces = faces[:, ::-1].copy()
-    return _largest_piece(vertices, faces)
+    return _field_surface(np.pad(solid.astype(np.float32), 1), 0.5, spacing, origin, direction, 1)
 
 
 def _largest_piece(vertices, faces):

@@ -17,7 +17,10 @@
     <model name="grasper" file="../instruments/grasper.xml"/>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.30 0.32 0.34" rgb2="0.25 0.27 0.29"
              width="256" height="256"/>
-    <material name="floor" texture="grid" texrepeat="8 8" reflectance="0.05"/>
+    <material name="floor" texture="grid" texrepeat="8 8" reflectance="0"/>
+    <!-- a dim abdominal-cavity background instead of black beyond the floor -->
+    <texture name="cavity" type="skybox" builtin="gradient" rgb1="0.42 0.30 0.28" rgb2="0.10 0.07 0.07"
+             width="256" height="256"/>
   </asset>
 
   <worldbody>

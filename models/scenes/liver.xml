@@ -17,7 +17,10 @@
     <model name="grasper" file="../instruments/grasper.xml"/>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.30 0.32 0.34" rgb2="0.25 0.27 0.29"
              width="256" height="256"/>
-    <material name="floor" texture="grid" texrepeat="8 8" reflectance="0.05"/>
+    <material name="floor" texture="grid" texrepeat="8 8" reflectance="0"/>
+    <!-- a dim abdominal-cavity background instead of black beyond the floor -->
+    <texture name="cavity" type="skybox" builtin="gradient" rgb1="0.42 0.30 0.28" rgb2="0.10 0.07 0.07"
+             width="256" height="256"/>
   </asset>
 
   <worldbody>
@@ -26,6 +29,10 @@
     <camera name="overview" pos="0 -0.42 0.42" xyaxes="1 0 0 0 0.71 0.71"/>
     <camera name="laparoscope" pos="0.02 -0.22 0.26" xyaxes="1 0 0 0 0.6 0.8" fovy="60"/>
     <geom name="floor" type="plane" size="0.4 0.4 0.01" material="floor"/>
+    <!-- what holds the liver, drawn only (no collision): the posterior abdominal wall and the
+         diaphragm under its posterior-superior bare area (its held region in organ.json) -->
+    <geom name="liver_support" type="ellipsoid" size="0.11 0.06 0.05" pos="-0.01 0.045 0.04"
+          contype="0" conaffinity="0" rgba="0.55 0.38 0.36 1"/>
     <frame name="probe_port" pos="-0.05 -0.01 0.24">
       <attach model="probe" body="probe" prefix=""/>
     </frame>
