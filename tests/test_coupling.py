@@ -385,6 +385,7 @@ PADDLE = body_scene("paddle", [SLIDE_JOINT,
                     world=['<geom name="support" type="plane" size="0.2 0.2 0.01" pos="0 0 {floor}"/>'])
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_1000_N_push_stays_bounded_and_finite():
     """A 4 x 4 cm paddle (200 g, on a slide) pushed down with 1000 N on an organ lying on its
     support: it comes to rest where the organ (and, once the tissue is crushed, the support)
@@ -464,6 +465,7 @@ def test_instrument_starting_inside_is_reported_then_released():
 GRASPER = GRASPER_SCENE   # the grasper mounted shaft along +x (mjbem.reference.scenes)
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_grasp_drags_the_surface_and_release_recovers():
     """A grasper (shaft along +x, jaws pointing -x, moving jaw above) closes on the free end of
     a 6 mm plate, lifts 1 cm and opens: the grasped points follow the jaws, the sensor feels
@@ -619,6 +621,7 @@ def test_grasp_capture_does_not_jump_the_force(dt):
         assert at >= before / CAPTURE_JUMP_MAX - CAPTURE_JUMP_FLOOR, msg
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_retraction_seed_3_captures_without_a_force_spike():
     """The scripted Retraction episode with seed 3 (the env run that found it): the liver's
     force on the grasper never reaches the tear force up to well past the capture, and changes
@@ -748,6 +751,7 @@ def _same(a, b):
     return all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_soak_short_is_deterministic_and_returns_to_rest():
     steps = 4000                                      # two cycles of pressing and grasping
     d1, worst, drift = _soak_checks(steps)

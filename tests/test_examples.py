@@ -15,6 +15,7 @@ def run_example(name, *args, monkeypatch):
     return runpy.run_path(f"{EXAMPLES}/{name}", run_name="not_main")
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_paper_figures(tmp_path, monkeypatch):
     pytest.importorskip("matplotlib")
     module = run_example("paper_figures.py", monkeypatch=monkeypatch)

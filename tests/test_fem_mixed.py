@@ -119,6 +119,7 @@ def test_agrees_with_displacement_p2_at_moderate_nu(meshes):
     assert mixed.meta["formulation"] == "Taylor-Hood P2-P1"
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_minres_and_direct_agree():
     mesh, mesh1, held, _ = _sphere_mesh(2)
     problem = fr.ClampPatchProblem("sphere")

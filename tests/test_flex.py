@@ -32,6 +32,7 @@ def result(problem):
     return flex.flex_static(problem, N, E, NU, quick=True, find_stable=False, reference=False)
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_mesh_keeps_the_surface_first(problem):
     mesh = flex.flex_mesh(problem, N)
     v, _, held = problem.coarse_surface(N)

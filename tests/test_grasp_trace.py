@@ -37,6 +37,9 @@ import pytest
 
 from mjbem.reference.hardcases import TIMESTEPS
 
+#: In the full run only (`-m "not slow"` leaves it out): whole grasp episodes at several timesteps (about 2 minutes).
+pytestmark = pytest.mark.slow
+
 #: One-step change bound (module docstring): safety factor on the stiffness term, floor (N).
 SAFETY = 2.0
 FLOOR = 0.05

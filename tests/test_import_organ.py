@@ -17,6 +17,9 @@ from mjbem import models
 from mjbem.organ import Organ
 from mjbem.organ.importer import import_organ, main
 
+#: In the full run only (`-m "not slow"` leaves it out): builds organ folders from segmentations (about 50 s).
+pytestmark = pytest.mark.slow
+
 nib = pytest.importorskip("nibabel")
 
 ROOT = Path(__file__).resolve().parents[1]

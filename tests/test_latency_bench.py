@@ -37,6 +37,7 @@ def _row(text, scenario):
     raise AssertionError(f"no table row for liver / {scenario}:\n{text}")
 
 
+@pytest.mark.slow      # several seconds: the full run only
 @pytest.mark.parametrize("scenario", ["press", "grasp", "strike"])
 def test_row_per_scenario(output, scenario):
     line = _row(output, scenario)

@@ -197,6 +197,7 @@ def test_held_points_matches_fixed_vertices_and_checks_shapes():
         models.held_points(v, v[:-1], m.meta["fixed"]["rule"])
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_load_conform_held():
     # The conforming coarse mesh (mjbem.surfaces.conform): about the stored vertex count (within the
     # 8 % count tolerance of conforming_mesh, 10 % asserted), a valid surface, and a held set

@@ -44,6 +44,7 @@ def test_scene_load_prints_no_warning(path, capfd):
     assert mujoco.get_mju_user_warning() is None
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_make_vec_prints_no_warning(capfd):
     """Four Palpation envs (the scene loaded four times, through envs.scenes.task_spec): silent."""
     gym = pytest.importorskip("gymnasium")

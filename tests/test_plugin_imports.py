@@ -10,6 +10,7 @@ import sys
 SCRIPT = """
 import json, sys
 import numpy as np
+import pytest
 import mjbem
 from mjbem.models import MODELS_DIR
 
@@ -25,6 +26,7 @@ print(json.dumps({"force": force, "banned": banned}))
 """
 
 
+@pytest.mark.slow      # several seconds: the full run only
 def test_stepping_a_scene_imports_no_reference_module():
     run = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
                          timeout=600)

@@ -35,7 +35,12 @@ from mjbem.surfaces.meshcheck import check_surface, signed_volume
 from mjbem.surfaces.projector import Projector
 from mjbem.surfaces.quality import face_normals
 from mjbem.surfaces.volume import (BAND_VOXELS, BoundaryDistance, largest_component_filled,
+
                                    marching_cubes, smooth_surface)
+
+#: In the full run only (`-m "not slow"` leaves it out): smooths several segmentations, the
+#: shipped liver's included (about 30 s).
+pytestmark = pytest.mark.slow
 
 pytest.importorskip("skimage")
 

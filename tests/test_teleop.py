@@ -15,6 +15,9 @@ pytest.importorskip("gymnasium")
 import mjbem.envs  # noqa: E402
 from mjbem.envs.teleop import HapticLoop, KeyboardDevice, ScriptedDevice  # noqa: E402
 
+#: In the full run only (`-m "not slow"` leaves it out): real-time 1 kHz loops.
+pytestmark = pytest.mark.slow
+
 RATE = 1000.0
 TICKS = 800                    # 0.8 s: 0.4 s to the contact point, then a 1 mm press
 

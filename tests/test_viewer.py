@@ -18,8 +18,9 @@ import pytest
 pytest.importorskip("glfw")
 
 XVFB = shutil.which("Xvfb")
-pytestmark = pytest.mark.skipif(XVFB is None or not sys.platform.startswith("linux"),
-                                reason="needs the Xvfb binary (apt-get install xvfb) on Linux")
+pytestmark = [pytest.mark.skipif(XVFB is None or not sys.platform.startswith("linux"),
+                                reason="needs the Xvfb binary (apt-get install xvfb) on Linux"),
+              pytest.mark.slow]   # Xvfb and 20 viewer cycles: the full run only
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
