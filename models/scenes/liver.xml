@@ -27,7 +27,7 @@
     <light pos="0 -0.3 0.8" dir="0 0.35 -1" diffuse="0.8 0.8 0.8"/>
     <light pos="0.3 0.2 0.6" dir="-0.4 -0.2 -1" diffuse="0.3 0.3 0.3" castshadow="false"/>
     <camera name="overview" pos="0 -0.42 0.42" xyaxes="1 0 0 0 0.71 0.71"/>
-    <camera name="laparoscope" pos="0.02 -0.22 0.26" xyaxes="1 0 0 0 0.6 0.8" fovy="60"/>
+    <camera name="laparoscope" pos="-0.04 -0.2 0.24" xyaxes="1 0 0 0 0.6 0.8" fovy="60"/>
     <geom name="floor" type="plane" size="0.4 0.4 0.01" material="floor"/>
     <!-- what holds the liver, drawn only (no collision): the posterior abdominal wall and the
          diaphragm under its posterior-superior bare area (its held region in organ.json) -->
