@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dicom_fixtures import new_series_uid, write_dicom_slice
 from scipy import ndimage
 
 from mjbem import models
@@ -247,29 +248,13 @@ def test_held_rule(seg, tmp_path):
 def write_dicom_series(folder, labels) -> Path:
     """The same label map (same patient anatomy) as a DICOM series: one slice per NIfTI k (RAS z
     = DICOM z), rows along j, columns along i; LPS = (-R, -A, S)."""
-    pydicom = pytest.importorskip("pydicom")
-    from pydicom.dataset import FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, SecondaryCaptureImageStorage, generate_uid
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    series = generate_uid()
+    series = new_series_uid()
     for k in range(labels.shape[2]):
-        ds = pydicom.Dataset()
-        ds.file_meta = FileMetaDataset()
-        ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds.file_meta.MediaStorageSOPClassUID = SecondaryCaptureImageStorage
-        ds.SOPClassUID = SecondaryCaptureImageStorage
-        ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID = generate_uid()
-        ds.SeriesInstanceUID = series
-        ds.Rows, ds.Columns = labels.shape[1], labels.shape[0]
-        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
-        ds.PixelSpacing = [SPACING_MM[1], SPACING_MM[0]]          # between rows (j), columns (i)
-        ds.ImageOrientationPatient = [1, 0, 0, 0, 1, 0]           # columns along L, rows along P
-        ds.ImagePositionPatient = [-AFFINE[0, 3], -AFFINE[1, 3], AFFINE[2, 3] + SPACING_MM[2] * k]
-        ds.PixelData = np.ascontiguousarray(labels[:, :, k].T.astype(np.uint16)).tobytes()
-        ds.save_as(folder / f"slice{k:03d}.dcm", enforce_file_format=True)
+        write_dicom_slice(folder / f"slice{k:03d}.dcm", labels[:, :, k].T, series,
+                          (SPACING_MM[1], SPACING_MM[0]),            # between rows (j), columns (i)
+                          (-AFFINE[0, 3], -AFFINE[1, 3], AFFINE[2, 3] + SPACING_MM[2] * k))
     return folder
 
 

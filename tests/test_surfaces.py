@@ -5,6 +5,7 @@ import warnings
 
 import numpy as np
 import pytest
+from dicom_fixtures import new_series_uid, write_dicom_slice
 import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
@@ -340,29 +341,12 @@ def test_nifti_volume_with_an_oblique_affine(tmp_path, bean):
 
 
 def test_dicom_series_of_a_label_map(tmp_path):
-    pydicom = pytest.importorskip("pydicom")
-    from pydicom.dataset import FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, SecondaryCaptureImageStorage, generate_uid
-
     mask = _bean_mask((2.5e-3, 2e-3, 2e-3))  # (slices, rows, columns)
     row_spacing, col_spacing, step = 2.0, 2.0, 2.5  # mm
-    series = generate_uid()
+    series = new_series_uid()
     for k in np.random.default_rng(0).permutation(mask.shape[0]):  # files out of order
-        ds = pydicom.Dataset()
-        ds.file_meta = FileMetaDataset()
-        ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds.file_meta.MediaStorageSOPClassUID = SecondaryCaptureImageStorage
-        ds.SOPClassUID = SecondaryCaptureImageStorage
-        ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID = generate_uid()
-        ds.SeriesInstanceUID = series
-        ds.Rows, ds.Columns = mask.shape[1], mask.shape[2]
-        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
-        ds.PixelSpacing = [row_spacing, col_spacing]
-        ds.ImageOrientationPatient = [1, 0, 0, 0, 1, 0]
-        ds.ImagePositionPatient = [-50.0, -40.0, 100.0 + step * k]
-        ds.PixelData = (mask[k].astype(np.uint16) * 7).tobytes()
-        ds.save_as(tmp_path / f"slice{k:03d}.dcm", enforce_file_format=True)
+        write_dicom_slice(tmp_path / f"slice{k:03d}.dcm", mask[k].astype(np.uint16) * 7, series,
+                          (row_spacing, col_spacing), (-50.0, -40.0, 100.0 + step * k))
     (tmp_path / "notes.txt").write_text("not a DICOM file")
     vol = S.read_volume(tmp_path)
     assert vol.data.shape == mask.shape and np.array_equal(vol.data == 7, mask)
