@@ -36,10 +36,17 @@ def _env_ids() -> str:
     return ", ".join(sorted(ENVIRONMENTS))
 
 
+class _Parser(argparse.ArgumentParser):
+    """The epilog lists the env ids, found (importing the envs) only when help is shown."""
+
+    def format_help(self) -> str:
+        self.epilog = EPILOG.format(envs=_env_ids())
+        return super().format_help()
+
+
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m mjbem", description=DESCRIPTION,
-                                epilog=EPILOG.format(envs=_env_ids()),
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = _Parser(prog="python -m mjbem", description=DESCRIPTION,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default=None, metavar="ID",
                    help="run one scripted episode of this Gymnasium environment instead")
     p.add_argument("--seed", type=int, default=0,
@@ -55,6 +62,11 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     backend = select_backend()
+    # a fresh install: the step kernels start compiling in the background before the imports
+    # (the scene load waits for them; mjbem.compiling)
+    from mjbem.compiling import precompile
+
+    precompile()
     if args.env is not None:
         from mjbem.envs.rollout import run_episode
 

@@ -56,8 +56,9 @@ LOWERED_FORCE = 0.002
 JAW_OPEN_TOLERANCE = 5e-4
 #: Phases of the grasp, in order (:class:`Script`), and the phases in which it is held.
 GRASP_PHASES = ("open", "advance", "close", "lift", "release", "lower", "back off")
-#: Video frame rate (frames per simulated second).
-FPS = 30
+#: Video frame rate (frames per simulated second): one frame every 20 steps of 2 ms, so the
+#: video plays in real time (and a software-GL frame costs ~55 ms: MuJoCo's mesh upload and render).
+FPS = 25
 
 
 @dataclass

@@ -9,8 +9,24 @@
 - :mod:`~mjbem.organ.anatomy`: the synthetic liver and kidney behind ``models/``.
 """
 
-from mjbem.organ.material import Material
-from mjbem.organ.organ import Organ, OrganState
-from mjbem.organ.springs import SpringLayer
+_LAZY = {"Material": "mjbem.organ.material", "Organ": "mjbem.organ.organ",
+         "OrganState": "mjbem.organ.organ", "SpringLayer": "mjbem.organ.springs"}
 
 __all__ = ["Material", "Organ", "OrganState", "SpringLayer"]
+
+
+def __getattr__(name: str):
+    # imported on first use, so that importing one module of this package (a compiled kernel
+    # for the background compile, mjbem.compiling) does not import all of it
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

@@ -13,6 +13,7 @@ import numpy as np
 from numba import njit
 
 from mjbem.constants import TINY
+from mjbem.plugin.sort_kernels import sort_prefix
 
 
 @njit(cache=True)
@@ -370,7 +371,7 @@ def detect(geom_table, poses, frame, history, targets, grid, points, state, surf
                 for b in range(3):
                     clear_pose[k, 3 + 3 * a + b] = R[a, b]
             clear_pose[k, 12] = emin
-        vbuf[:nv] = np.sort(vbuf[:nv])      # vertex order, as a plain scan would give
+        sort_prefix(vbuf, nv)               # vertex order, as a plain scan would give
         if nf == 0 and (nv == 0 or np.sqrt(best) > slack):
             touching[k] = False
             inside_geom[k] = False
@@ -512,7 +513,8 @@ def detect(geom_table, poses, frame, history, targets, grid, points, state, surf
             nout += 1
         elif b_lo[i] < b_lo[slot[j]]:
             slot[j] = i
-    cand = np.sort(pbuf[:nout])
+    cand = pbuf[:nout].copy()
+    sort_prefix(cand, nout)
     req = np.empty(nout)
     cgeom = np.empty(nout, np.int64)
     un = np.empty(nout)

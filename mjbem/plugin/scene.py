@@ -79,6 +79,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mjbem.compiling import precompile
 from mjbem.constants import DEFAULT_MASK_SCALE, TINY
 from mjbem.plugin.collision import INSTRUMENT_BIT, ORGAN_BIT, FlexSurface
 from mjbem.plugin.coupling import OrganCoupling
@@ -662,6 +663,9 @@ def load_scene(path, *, organs: dict | None = None):
                 if spec.body(jb) is None:
                     raise ValueError(f"instrument {name!r}: no jaw body {jb!r} in the scene")
 
+    # on a fresh install the step kernels compile in background processes while the organs
+    # are built (their BEM precompute); they then load from numba's cache at the first step
+    ahead = precompile() if entries else None
     built = []
     for e in entries:
         organ = given.get(e.name) or _build_organ(e, base_dir)
@@ -707,6 +711,8 @@ def load_scene(path, *, organs: dict | None = None):
             s.datatype = mujoco.mjtDataType.mjDATATYPE_REAL
         built.append((e, organ, R, pos, names, has_render, n))
 
+    if ahead is not None:
+        ahead.wait()
     model = quiet_compile(spec)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)

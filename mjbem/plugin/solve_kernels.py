@@ -8,6 +8,7 @@ import numpy as np
 from numba import njit
 
 from mjbem.constants import TINY
+from mjbem.plugin.sort_kernels import stable_order, unique
 
 
 @njit(cache=True)
@@ -115,12 +116,28 @@ def lu_solve(A, b):
 def pinv_solve(A, b, rtol):
     """The minimum-norm least-squares ``A^+ b``, singular values below ``rtol`` of the largest
     dropped: from the eigenvectors of ``A^T A`` (eigenvalues ``sigma^2``)."""
-    w, V = np.linalg.eigh(A.T @ A)
+    m, n = A.shape
+    S = np.zeros((n, n))                      # A^T A
+    Atb = np.zeros(n)                         # A^T b
+    for k in range(m):
+        for i in range(n):
+            Atb[i] += A[k, i] * b[k]
+            for j in range(n):
+                S[i, j] += A[k, i] * A[k, j]
+    w, V = np.linalg.eigh(S)
     cut = rtol * rtol * max(w.max(), TINY)
-    y = V.T @ (A.T @ b)
-    for i in range(w.shape[0]):
-        y[i] = y[i] / w[i] if w[i] > cut else 0.0
-    return V @ y
+    y = np.zeros(n)                           # V^T A^T b, scaled by 1 / sigma^2
+    for i in range(n):
+        if w[i] > cut:
+            s = 0.0
+            for k in range(n):
+                s += V[k, i] * Atb[k]
+            y[i] = s / w[i]
+    x = np.zeros(n)                           # V y
+    for k in range(n):
+        for i in range(n):
+            x[k] += V[k, i] * y[i]
+    return x
 
 
 @njit(cache=True)
@@ -155,7 +172,8 @@ def active_set(A, rhs, uni, active, max_iter, block_iter, tol, rtol):
     slack = np.empty(nc)
     it = 0
     while True:
-        z[:] = 0.0
+        for i in range(nc):
+            z[i] = 0.0
         na = 0
         for i in range(nc):
             if active[i]:
@@ -289,7 +307,7 @@ def assemble(cand, req, cgeom, mdir, u_c, gp, gbody, gtarget, u_g, rest, geom_bo
         bodies[i] = geom_body[cgeom[i]]
     for i in range(ngp):
         bodies[nc + i] = gbody[i]
-    owners = np.unique(bodies)
+    owners = unique(bodies)
     dynamic = False
     for o in owners:
         if body_dofs[o]:
@@ -380,12 +398,30 @@ def loads(cand, cgeom, mdir, gp, gbody, ginstr, z, geom_body, geom_instrument, o
         ins[i] = ginstr[r]
     for i in range(tot):
         keep[i] = F[i, 0] != 0.0 or F[i, 1] != 0.0 or F[i, 2] != 0.0
-    sel = np.flatnonzero(keep)
-    if ngp:
-        sel = sel[np.argsort(pts[sel], kind="mergesort")]
-    k = sel.shape[0]
-    f_pts = pts[sel]
-    f_org = F[sel]
+    k = 0
+    for i in range(tot):
+        if keep[i]:
+            k += 1
+    sel = np.empty(k, np.int64)               # the loaded points ...
+    r = 0
+    for i in range(tot):
+        if keep[i]:
+            sel[r] = i
+            r += 1
+    if ngp:                                   # ... by point (grasped ones after contacts)
+        keys = np.empty(k, np.int64)
+        for r in range(k):
+            keys[r] = pts[sel[r]]
+        order = stable_order(keys)
+        for r in range(k):
+            keys[r] = sel[order[r]]
+        sel = keys
+    f_pts = np.empty(k, np.int64)
+    f_org = np.empty((k, 3))
+    for r in range(k):
+        f_pts[r] = pts[sel[r]]
+        for a in range(3):
+            f_org[r, a] = F[sel[r], a]
     f_owner = np.empty(k, np.int64)
     nodes = np.empty(3 * k, np.int64)
     nodal = np.empty((3 * k, 3))
@@ -401,7 +437,7 @@ def loads(cand, cgeom, mdir, gp, gbody, ginstr, z, geom_body, geom_instrument, o
         for a in range(3):
             instrument[ins[i], a] -= F[i, a]
     # the nodal load on distinct vertices, summed in the order of the points
-    verts = np.unique(nodes)
+    verts = unique(nodes)
     load = np.zeros((verts.shape[0], 3))
     for r in range(3 * k):
         s = np.searchsorted(verts, nodes[r])

@@ -9,7 +9,6 @@
   <option timestep="0.002" integrator="implicitfast"/>
   <visual>
     <global offwidth="640" offheight="480"/>
-    <quality shadowsize="1024"/>
   </visual>
 
   <asset>
@@ -24,7 +23,9 @@
   </asset>
 
   <worldbody>
-    <light pos="0 -0.3 0.8" dir="0 0.35 -1" diffuse="0.8 0.8 0.8"/>
+    <!-- no shadows: a laparoscope lights the cavity from beside its lens, so little of the
+         shadows shows; and offscreen (software GL) they double the cost of a frame -->
+    <light pos="0 -0.3 0.8" dir="0 0.35 -1" diffuse="0.8 0.8 0.8" castshadow="false"/>
     <light pos="0.3 0.2 0.6" dir="-0.4 -0.2 -1" diffuse="0.3 0.3 0.3" castshadow="false"/>
     <camera name="overview" pos="-0.02 -0.45 0.36" xyaxes="1 0 0 0 0.62 0.78"/>
     <camera name="laparoscope" pos="-0.07 -0.2 0.12" xyaxes="1 0 0 0 0.3 0.95" fovy="60"/>
