@@ -223,4 +223,10 @@ def _compile_missing() -> None:
 
 
 if __name__ == "__main__":
+    import os
+
+    try:  # behind the caller's own work: its BEM precompute runs on BLAS threads that lose
+        os.nice(10)  # much more than their share when they must wait for a core
+    except (AttributeError, OSError):
+        pass
     _compile_missing()
