@@ -59,7 +59,9 @@ def test_scene_survives_random_instrument_motion(path):
     assert organs and instruments, f"{path.name} declares no organ or no instrument"
     for entry in organs:
         assert data.sensor(f"{entry.name}_force").data.shape == (3,)
-        assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, f"mjbem_{entry.name}_surface") >= 0
+        # nothing but the instruments moves in the shipped scenes: no flex collision surface
+        assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, f"mjbem_{entry.name}_surface") < 0
+        assert plugin.organs[entry.name].flex is None
         assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MESH, f"mjbem_{entry.name}_render") >= 0
     forces = random_motion(model, data, plugin, DURATION)
     assert not _warnings(data), f"{path.name}: MuJoCo warnings {_warnings(data)}"
@@ -94,9 +96,17 @@ def test_instruments_attached_with_a_prefix(tmp_path):
     assert data.sensor("liver_probe_force").data.shape == (3,)
 
 
-def test_reset_restores_the_rest_state_exactly():
-    path = SCENES[0]
+def test_reset_restores_the_rest_state_exactly(tmp_path):
+    """Reset after random motion: the particles, the collision surface (asked for with
+    ``collision_surface=on``: the shipped scene has none) and the sensors at rest again."""
+    scene = SCENES[[p.stem for p in SCENES].index("liver")]
+    text = scene.read_text().replace('data="model=../liver;', 'data="collision_surface=on; model=../liver;')
+    text = text.replace("../instruments/", str(scene.parents[1] / "instruments") + "/")
+    text = text.replace("model=../liver", f"model={scene.parents[1] / 'liver'}")
+    path = tmp_path / "with_surface.xml"
+    path.write_text(text)
     model, data, plugin = mjbem.load_scene(path)
+    assert model.nflex == 1
     rest = {n: h.organ.particle_positions.copy() for n, h in plugin.organs.items()}
     flex0 = model.flex_vert.copy()
     random_motion(model, data, plugin, 0.5, seed=3)

@@ -25,13 +25,21 @@ Contact bits (``contype`` / ``conaffinity``): the flex has ``contype = 0`` and
 ``conaffinity = ORGAN_BIT``; instrument geoms have :data:`ORGAN_BIT` removed from their
 ``contype`` and :data:`INSTRUMENT_BIT` added, so ``(instrument.contype & flex.conaffinity) == 0``
 while instrument - table / instrument - object contacts are unchanged.
+
+Only where something can touch it: the flex costs MuJoCo's step 36-64 us even when nothing
+collides with it (``mj_flex`` refits its boxes every step; liver and kidney scenes, this
+machine), so a scene gets it only for an organ that another body could reach
+(:func:`geoms_reaching`): a geom that collides with it on a moving body (a joint or a mocap
+body; MuJoCo does not collide a world-attached flex with static geoms). In the shipped scenes
+nothing but the instruments reaches the organs, and they go without.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["FlexSurface", "ORGAN_BIT", "INSTRUMENT_BIT", "FLEX_RADIUS", "FLEX_GROUP"]
+__all__ = ["FlexSurface", "geoms_reaching", "ORGAN_BIT", "INSTRUMENT_BIT", "FLEX_RADIUS",
+           "FLEX_GROUP"]
 
 #: The contact bit (MuJoCo's default 1) through which ordinary geoms collide with organs.
 ORGAN_BIT = 1
@@ -42,6 +50,37 @@ FLEX_RADIUS = 5.0e-4
 #: Geom group of the flex: hidden by default in MuJoCo's viewer (groups 0-2 are shown); the fine
 #: render mesh is what one sees.
 FLEX_GROUP = 3
+
+
+def geoms_reaching(spec) -> list:
+    """The geoms (and flexes) of a scene that could touch an organ's collision surface.
+
+    The surface is a rigid flex (all its vertices on the world body), so MuJoCo collides it
+    with moving bodies only: a geom counts when its ``contype`` has :data:`ORGAN_BIT` and its
+    body moves (a joint, or a mocap body, on its way to the world; instrument geoms have the bit
+    removed by then). Another flex counts when it collides with the surface (the organs' own
+    are not in the spec yet).
+
+    Parameters
+    ----------
+    spec : mujoco.MjSpec
+
+    Returns
+    -------
+    list of str
+        Their names (``"unnamed geom of body B"`` / ``"unnamed flex"`` where unnamed).
+    """
+    out = []
+    stack = [(spec.worldbody, False)]
+    while stack:
+        body, moving = stack.pop()
+        moving = moving or bool(body.mocap) or len(body.joints) > 0
+        if moving:
+            out += [g.name or f"unnamed geom of body {body.name!r}" for g in body.geoms
+                    if int(g.contype) & ORGAN_BIT]
+        stack.extend((child, moving) for child in body.bodies)
+    out += [f.name or "unnamed flex" for f in spec.flexes if int(f.contype) & ORGAN_BIT]
+    return out
 
 
 class FlexSurface:

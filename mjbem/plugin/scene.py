@@ -14,8 +14,8 @@ its ``data`` holds ``key=value`` pairs separated by ``;``::
 
 Plain MuJoCo loads such a file unchanged (``<custom>`` text is inert); :func:`load_scene` reads
 the entries and adds each organ to the model with :class:`mujoco.MjSpec` before compiling:
-its collision surface (a flex, :mod:`mjbem.plugin.collision`), its render mesh (a mesh geom on a
-static body ``mjbem_NAME``), and 3-D user sensors ``NAME_force`` (force the organ exerts on all
+its collision surface where another body can reach it (a flex, :mod:`mjbem.plugin.collision`),
+its render mesh (a mesh geom on a static body ``mjbem_NAME``), and 3-D user sensors ``NAME_force`` (force the organ exerts on all
 its instruments) and ``NAME_INSTRUMENT_force`` (on each), in newtons, world frame.
 
 Organ keys (all but ``model`` optional):
@@ -40,6 +40,10 @@ Organ keys (all but ``model`` optional):
     Resolution of the physics mesh and particles (default: the model's stored mesh, 1).
 ``rgba``
     Colour of the render mesh.
+``collision_surface``
+    ``auto`` (default: the organ gets its flex collision surface only when a geom of a moving
+    body other than the instruments collides with organs, :func:`mjbem.plugin.collision.geoms_reaching`;
+    the flex costs MuJoCo's step 36-64 us), ``on`` or ``off``.
 
 Instrument keys: ``body`` (its root body: every collidable sphere, capsule, ellipsoid, cylinder
 or box geom in its subtree touches organs) and, for a grasper, ``jaws`` (its two jaw bodies).
@@ -81,7 +85,7 @@ import numpy as np
 
 from mjbem.compiling import precompile
 from mjbem.constants import DEFAULT_MASK_SCALE, TINY
-from mjbem.plugin.collision import INSTRUMENT_BIT, ORGAN_BIT, FlexSurface
+from mjbem.plugin.collision import INSTRUMENT_BIT, ORGAN_BIT, FlexSurface, geoms_reaching
 from mjbem.plugin.coupling import OrganCoupling
 from mjbem.plugin.geometry import check_contact_geom
 from mjbem.plugin.instruments import Instrument, InstrumentInputs
@@ -110,6 +114,7 @@ class OrganEntry:
     coarse_vertices: int | None = None
     particle_density: float = 1.0
     rgba: tuple = _DEFAULT_RGBA
+    collision_surface: str = "auto"
 
 
 @dataclasses.dataclass
@@ -162,7 +167,7 @@ def parse_scene(spec):
     """
     organs, instruments = [], {}
     known = {"model", "pos", "quat", "euler", "instruments", "mask_scale", "contact", "coarse_vertices",
-             "particle_density", "rgba", *_MATERIAL_KEYS}
+             "particle_density", "rgba", "collision_surface", *_MATERIAL_KEYS}
     for text in spec.texts:
         # an entry that came in through <attach prefix="P"> is named P + "mjbem:...": its body
         # names carry the same prefix
@@ -206,6 +211,11 @@ def parse_scene(spec):
                 entry.particle_density = _floats(text.name, "particle_density", kv["particle_density"], 1)[0]
             if "rgba" in kv:
                 entry.rgba = _floats(text.name, "rgba", kv["rgba"], 4)
+            if "collision_surface" in kv:
+                if kv["collision_surface"] not in ("auto", "on", "off"):
+                    raise ValueError(f"{text.name}: collision_surface must be auto, on or off, "
+                                     f"got {kv['collision_surface']!r}")
+                entry.collision_surface = kv["collision_surface"]
             organs.append(entry)
         elif cut >= 0:
             name = text.name[cut + len(INSTRUMENT_PREFIX):]
@@ -286,7 +296,7 @@ class _OrganHandle:
         self.normal_matrix = None         # render faces -> vertices incidence, built once
         self.version = 0                  # bumped when the particles move
         self.synced_revision = None       # organ revision behind the flex
-        self.world_buffer = np.zeros((flex.n, 3))
+        self.world_buffer = np.zeros((flex.n, 3)) if flex is not None else None
         self.flex_view = None
         self.sensors_loaded = True        # whether the last sensor values written were nonzero
         self.sensor_slots = [sensors[1].get(ins.name, -1) for ins in coupling.instruments]
@@ -304,7 +314,8 @@ class ScenePlugin:
     data : mujoco.MjData
     organs : dict of str -> _OrganHandle
         Per organ: ``.organ`` (:class:`mjbem.organ.organ.Organ`), ``.coupling``
-        (:class:`mjbem.plugin.coupling.OrganCoupling`), ``.flex`` (:class:`mjbem.plugin.collision.FlexSurface`).
+        (:class:`mjbem.plugin.coupling.OrganCoupling`), ``.flex``
+        (:class:`mjbem.plugin.collision.FlexSurface`, or None where nothing else can touch it).
     timings : dict
         Seconds spent in the last :meth:`step`: ``mujoco`` (mj_step1 + mj_step2; for RK4 models
         mj_step1 + mj_step), ``organs``
@@ -356,7 +367,7 @@ class ScenePlugin:
         clock = time.perf_counter
         t0 = clock()
         # MuJoCo contacts of other bodies with the collision surface load the organ next step.
-        if d.ncon or h.coupling.external_forces is not None:
+        if h.flex is not None and (d.ncon or h.coupling.external_forces is not None):
             idx, forces = h.flex.contact_loads(m, d)
             h.coupling.set_external_forces(idx, forces)
         self._sync_surface(h)
@@ -371,13 +382,15 @@ class ScenePlugin:
         if not force and revision == h.synced_revision:
             return
         h.synced_revision = revision
+        h.version += 1
+        if h.flex is None:
+            return
         if h.flex_view is None:        # the flex's vertices in the model (a view, kept)
             h.flex_view = h.flex.vertices(self.model)
         n = h.flex.n
         c = h.coupling
         np.matmul(h.organ.particle_positions[:n], c.rot.T, out=h.world_buffer)
         np.add(h.world_buffer, c.pos, out=h.flex_view)
-        h.version += 1
 
     def _write_sensors(self, h, force=False) -> None:
         total_adr, per = h.sensors
@@ -666,6 +679,8 @@ def load_scene(path, *, organs: dict | None = None):
     # on a fresh install the step kernels compile in background processes while the organs
     # are built (their BEM precompute); they then load from numba's cache at the first step
     ahead = precompile() if entries else None
+    # the organs' collision surfaces, for what else can reach them (instruments cannot)
+    touching = tuple(geoms_reaching(spec))
     built = []
     for e in entries:
         organ = given.get(e.name) or _build_organ(e, base_dir)
@@ -673,9 +688,10 @@ def load_scene(path, *, organs: dict | None = None):
         pos = np.asarray(e.pos, dtype=float)
         coarse = organ.surfaces.coarse
         n = len(coarse.vertices)
-        FlexSurface.add_to_spec(spec, f"mjbem_{e.name}_surface",
-                                np.asarray(coarse.vertices) @ R.T + pos, np.asarray(coarse.faces),
-                                rgba=e.rgba)
+        if _wants_surface(e, touching):
+            FlexSurface.add_to_spec(spec, f"mjbem_{e.name}_surface",
+                                    np.asarray(coarse.vertices) @ R.T + pos,
+                                    np.asarray(coarse.faces), rgba=e.rgba)
         has_render = organ.has_render_mesh
         fine = organ.surfaces.fine if has_render else None
         body = spec.worldbody.add_body()
@@ -728,9 +744,11 @@ def load_scene(path, *, organs: dict | None = None):
             instruments.append(Instrument(name=nm, geoms=np.asarray(gids, np.int64), jaws=jaws,
                                           root=int(spec.body(ie.body).id)))
         coupling = OrganCoupling(organ, model, instruments, pos=pos, rot=R, contact=e.contact)
-        flex = FlexSurface(model, f"mjbem_{e.name}_surface")
-        if flex.n != n:
-            raise RuntimeError(f"flex of {e.name} has {flex.n} vertices, expected {n}")
+        flex = None
+        if _wants_surface(e, touching):
+            flex = FlexSurface(model, f"mjbem_{e.name}_surface")
+            if flex.n != n:
+                raise RuntimeError(f"flex of {e.name} has {flex.n} vertices, expected {n}")
         mesh_id = geom_id = -1
         if has_render:
             mesh_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MESH, f"mjbem_{e.name}_render")
@@ -743,6 +761,15 @@ def load_scene(path, *, organs: dict | None = None):
         handles.append(_OrganHandle(e, organ, coupling, flex, mesh_id, geom_id, (int(total), per)))
     plugin = ScenePlugin(model, data, handles)
     return model, data, plugin
+
+
+def _wants_surface(entry, touching) -> bool:
+    """Whether the organ gets its flex collision surface: ``collision_surface=auto`` (the
+    default) when another body's geom can reach it (``touching``), ``on`` / ``off`` always /
+    never."""
+    if entry.collision_surface == "auto":
+        return bool(touching)
+    return entry.collision_surface == "on"
 
 
 def _subtree_geoms(root, instrument):
