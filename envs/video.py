@@ -57,10 +57,14 @@ class ForcePanel:
     limit : float, optional
         A force limit (N), drawn in red.
     title : str
+    colour_bar : float, optional
+        With the organ coloured by its displacement
+        (:meth:`mjbem.plugin.scene.ScenePlugin.colour_by_displacement`): the scale (m) at the
+        map's top; the panel then carries the matching colour bar (mm).
     """
 
     def __init__(self, times, forces, height: int, width: int | None = None, *, target=None,
-                 limit=None, title: str = "force on the instrument"):
+                 limit=None, title: str = "force on the instrument", colour_bar=None):
         require("matplotlib", "render")
         import matplotlib
 
@@ -95,6 +99,8 @@ class ForcePanel:
         ax.set_title(title, fontsize=9)
         ax.legend(loc="upper left", fontsize=7)
         ax.grid(alpha=0.3)
+        if colour_bar is not None:
+            _add_colour_bar(fig, ax, float(colour_bar))
         fig.tight_layout()
         fig.canvas.draw()
         self.image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
@@ -116,6 +122,20 @@ class ForcePanel:
         img[r0:r1, c + 1 : self._right] = (255 - (255 - future.astype(np.int16)) // 4).astype(np.uint8)
         img[r0:r1, max(c - 1, 0) : c + 1] = (40, 40, 40)
         return img
+
+
+def _add_colour_bar(fig, ax, scale: float) -> None:
+    """The displacement colour bar (mjbem.plugin.render's map, 0 to ``scale`` m, in mm) at the
+    plot's right."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import ListedColormap, Normalize
+
+    from mjbem.plugin.render import colour_table
+
+    mappable = ScalarMappable(Normalize(0.0, scale * 1e3), ListedColormap(colour_table() / 255.0))
+    bar = fig.colorbar(mappable, ax=ax, fraction=0.05, pad=0.02)
+    bar.set_label("organ displacement (mm)", fontsize=7)
+    bar.ax.tick_params(labelsize=6)
 
 
 def side_by_side(frame: np.ndarray, panel: np.ndarray) -> np.ndarray:

@@ -9,6 +9,7 @@ Usage::
     python examples/render_episode.py                              # palpation, out/render_episode/
     python examples/render_episode.py --env mjbem/Retraction-v0 --camera overview
     python examples/render_episode.py --quick                      # 20 steps, 240 x 240
+    python examples/render_episode.py --colour 3                   # organ coloured 0-3 mm
 """
 
 from __future__ import annotations
@@ -38,15 +39,22 @@ class EpisodeRenderer:
         Frame size (pixels).
     camera : str, optional
         Camera name (default: the task's).
+    colour : float, optional
+        Colour the organ by its displacement, up to this (m) at the colour map's top, with a
+        colour bar beside the force plot.
     """
 
     def __init__(self, env_id: str = "mjbem/Palpation-v0", seed: int = 0, width: int = 480,
-                 height: int = 480, camera: str | None = None):
+                 height: int = 480, camera: str | None = None, colour: float | None = None):
         self.env_id = env_id
         self.env = mjbem.envs.make(env_id, render_mode="rgb_array", width=width, height=height,
                                    camera=camera)
         self.policy = scripted_policy(env_id)
         self.env.reset(seed=seed)
+        self.colour = colour
+        if colour is not None:
+            u = self.env.unwrapped
+            u.plugin.colour_by_displacement(u.organ_names[0], colour)
         self.frames = [self.render()]
         self.times, self.forces = [0.0], [0.0]
         self.done = False
@@ -70,7 +78,7 @@ class EpisodeRenderer:
         h = self.frames[0].shape[0]
         panel = ForcePanel(self.times, self.forces, h, h, target=self.info.get("target_force"),
                            limit=getattr(u, "max_force", None) or getattr(u, "tear_force", None),
-                           title=f"{self.env_id}: |F| on the instrument")
+                           title=f"{self.env_id}: |F| on the instrument", colour_bar=self.colour)
         framed = [side_by_side(f, panel.frame(k)) for k, f in enumerate(self.frames)]
         video = write_video(out / "episode.mp4", framed, fps=self.env.metadata["render_fps"])
         strip = write_strip(out / "strip.png", framed[:: max(1, len(framed) // 12)] or framed, count=6)
@@ -86,10 +94,13 @@ def main(argv=None) -> list[Path]:
     parser.add_argument("--camera", default=None)
     parser.add_argument("--quick", action="store_true", help="20 steps, 240 x 240")
     parser.add_argument("--out", default="out/render_episode")
+    parser.add_argument("--colour", type=float, default=None, metavar="MM",
+                        help="colour the organ by its displacement, 0 to MM millimetres")
     args = parser.parse_args(argv)
     steps = 20 if args.quick else args.steps
     size = 240 if args.quick else args.size
-    episode = EpisodeRenderer(args.env, args.seed, size, size, args.camera)
+    colour = None if args.colour is None else args.colour * 1e-3
+    episode = EpisodeRenderer(args.env, args.seed, size, size, args.camera, colour)
     limit = steps or episode.env.spec.max_episode_steps
     for _ in range(limit):
         episode.step()

@@ -56,6 +56,9 @@ def parser() -> argparse.ArgumentParser:
                    help="MP4 to write (default out/episode.mp4; '' for none)")
     p.add_argument("--trace", default="out/episode_forces.csv", metavar="PATH",
                    help="main job: force trace CSV (default out/episode_forces.csv)")
+    p.add_argument("--colour", action="store_true",
+                   help="main job: colour the liver in the video by its displacement (0-5 mm), "
+                        "with a colour bar beside the force plot")
     return p
 
 
@@ -76,7 +79,7 @@ def main(argv=None) -> int:
     from mjbem.episode import run_press_and_grasp
 
     print(f"rendering: {backend}")
-    run_press_and_grasp(video=args.video or None, trace=args.trace)
+    run_press_and_grasp(video=args.video or None, trace=args.trace, colour=args.colour)
     return 0
 
 

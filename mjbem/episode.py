@@ -56,6 +56,8 @@ LOWERED_FORCE = 0.002
 JAW_OPEN_TOLERANCE = 5e-4
 #: Phases of the grasp, in order (:class:`Script`), and the phases in which it is held.
 GRASP_PHASES = ("open", "advance", "close", "lift", "release", "lower", "back off")
+#: With ``colour=True``: the displacement (m) at the colour map's top.
+COLOUR_SCALE = 0.005
 #: Video frame rate (frames per simulated second): one frame every 20 steps of 2 ms, so the
 #: video plays in real time (and a software-GL frame costs ~55 ms: MuJoCo's mesh upload and render).
 FPS = 25
@@ -187,7 +189,7 @@ def _summary(name, values_s):
 
 def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episode_forces.csv",
                         width: int = 480, height: int = 480, max_time: float = 8.0,
-                        out=None) -> dict:
+                        colour: bool = False, out=None) -> dict:
     """Run the scripted press-and-grasp episode and report it.
 
     Parameters
@@ -204,6 +206,9 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
         Video frame size (pixels); the force plot is added beside it.
     max_time : float
         Simulated time limit (s).
+    colour : bool
+        Colour the liver in the video by its displacement (up to :data:`COLOUR_SCALE`), with a
+        colour bar in the force plot.
     out : file, optional
         Where the report goes (default: the current ``sys.stdout``).
 
@@ -232,6 +237,8 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
 
         render, why = gl_available()
     renderer = mujoco.Renderer(model, height, width) if render else None
+    if renderer is not None and colour:
+        plugin.colour_by_displacement("liver", COLOUR_SCALE)
     frames, frame_every = [], max(1, int(round(1.0 / (FPS * dt))))
 
     rows = []
@@ -280,7 +287,8 @@ def run_press_and_grasp(scene=None, *, video="out/episode.mp4", trace="out/episo
         curves = {f"{name} |F| (N)": np.r_[0.0, np.linalg.norm(f, axis=1)[::frame_every]]
                   for name, f in (("probe", probe), ("grasper", grasper))}
         panel = ForcePanel(np.r_[0.0, times[::frame_every]], curves, height, width,
-                           title="liver: force on each instrument")
+                           title="liver: force on each instrument",
+                           colour_bar=COLOUR_SCALE if colour else None)
         written_video = write_video(video, (side_by_side(f, panel.frame(i + 1)) for i, f in enumerate(frames)),
                                     fps=FPS)
 

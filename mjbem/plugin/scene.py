@@ -84,8 +84,9 @@ from pathlib import Path
 import numpy as np
 
 from mjbem.compiling import precompile
-from mjbem.constants import DEFAULT_MASK_SCALE, TINY
+from mjbem.constants import DEFAULT_MASK_SCALE
 from mjbem.plugin.collision import INSTRUMENT_BIT, ORGAN_BIT, FlexSurface, geoms_reaching
+from mjbem.plugin.render import DisplacementColours, add_colour_map, vertex_normals
 from mjbem.plugin.coupling import OrganCoupling
 from mjbem.plugin.geometry import check_contact_geom
 from mjbem.plugin.instruments import Instrument, InstrumentInputs
@@ -293,6 +294,7 @@ class _OrganHandle:
         self.uploaded = weakref.WeakKeyDictionary()   # GL context -> version uploaded to it
         self.uploaded_by_id = {}
         self.render_transform = None      # organ frame -> render geom frame (M, t)
+        self.colours = None               # DisplacementColours of the render mesh
         self.normal_matrix = None         # render faces -> vertices incidence, built once
         self.version = 0                  # bumped when the particles move
         self.synced_revision = None       # organ revision behind the flex
@@ -495,6 +497,19 @@ class ScenePlugin:
         """The organ's deformed render vertices and their normals, into the model's mesh."""
         self._commit_render_mesh(h, *self._render_mesh(h))
 
+    def colour_by_displacement(self, organ: str, scale: float | None = 0.005) -> None:
+        """Colour an organ's render mesh by the magnitude of its displacement, from the colour
+        map's bottom at rest to its top at ``scale`` (m) and beyond
+        (:func:`mjbem.plugin.colours.colour_table` draws the matching colour bar); ``None``:
+        the organ's own colour again. Takes effect at the next :meth:`update_render_mesh`."""
+        h = self.organs[organ]
+        if h.colours is None:
+            raise ValueError(f"organ {organ!r} has no render mesh to colour")
+        h.colours.set_scale(self.model, scale)
+        h.render_version.clear()              # rewrite the mesh and upload it again
+        h.uploaded.clear()
+        h.uploaded_by_id.clear()
+
     def _render_mesh(self, h, particle_positions=None):
         """Render vertices and normals (or None) of organ ``h`` for particle positions (default:
         now), in the mesh geom's frame (the compiler may have re-centred the mesh)."""
@@ -505,7 +520,7 @@ class ScenePlugin:
             h.render_transform = (c.rot.T @ Rg, (c.pos - self.data.geom_xpos[h.geom_id]) @ Rg)
         M, t = h.render_transform
         local = h.organ.render_vertices(particle_positions) @ M + t
-        return local, _vertex_normals(self.model, h.mesh_id, local, h)
+        return local, vertex_normals(self.model, h.mesh_id, local, h)
 
     def _commit_render_mesh(self, h, local, normals) -> None:
         m = self.model
@@ -514,6 +529,8 @@ class ScenePlugin:
         if normals is not None:
             nadr = int(m.mesh_normaladr[h.mesh_id])
             m.mesh_normal[nadr : nadr + len(normals)] = normals
+        if h.colours is not None:
+            h.colours.write(local)
 
     def render_snapshot(self, versions: dict):
         """The render meshes of the organs that moved since ``versions`` (organ name -> the
@@ -543,32 +560,6 @@ class ScenePlugin:
                 return [h.mesh_id for h, _, _ in meshes]
             return commit
         return job
-
-
-def _vertex_normals(model, mesh_id, vertices, cache=None):
-    """Per-vertex normals (area-weighted face normals summed at their corners) when the compiler
-    stored one normal per vertex, else None. The face -> vertex sum is a sparse product with an
-    incidence matrix built once (kept on ``cache``, an organ handle)."""
-    import scipy.sparse as sp
-
-    nnum = int(model.mesh_normalnum[mesh_id])
-    if nnum != len(vertices):
-        return None
-    S = getattr(cache, "normal_matrix", None)
-    if S is None:
-        fadr = int(model.mesh_faceadr[mesh_id])
-        fnum = int(model.mesh_facenum[mesh_id])
-        faces = np.asarray(model.mesh_face[fadr : fadr + fnum], dtype=np.int64)
-        S = sp.csr_matrix((np.ones(3 * fnum), (faces.ravel(), np.repeat(np.arange(fnum), 3))),
-                          shape=(nnum, fnum))
-        S = (S, faces)
-        if cache is not None:
-            cache.normal_matrix = S
-    incidence, faces = S
-    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
-    nrm = incidence @ np.cross(b - a, c - a)
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), TINY)
-    return nrm
 
 
 # --------------------------------------------------------------------------------------------
@@ -703,6 +694,8 @@ def load_scene(path, *, organs: dict | None = None):
             mesh.name = f"mjbem_{e.name}_render"
             mesh.uservert = np.asarray(fine.vertices, dtype=float).ravel().tolist()
             mesh.userface = np.asarray(fine.faces, dtype=np.int64).ravel().tolist()
+            mesh.usertexcoord = np.tile([0.0, 0.5], len(fine.vertices)).tolist()  # colouring
+            add_colour_map(spec)
             geom = body.add_geom()
             geom.name = f"mjbem_{e.name}_render"
             geom.type = mujoco.mjtGeom.mjGEOM_MESH
@@ -759,6 +752,10 @@ def load_scene(path, *, organs: dict | None = None):
         per = {nm: int(model.sensor_adr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR,
                                                           f"{e.name}_{nm}_force")]) for nm in names}
         handles.append(_OrganHandle(e, organ, coupling, flex, mesh_id, geom_id, (int(total), per)))
+        if has_render:
+            adr = int(model.mesh_vertadr[mesh_id])
+            handles[-1].colours = DisplacementColours(
+                model, mesh_id, geom_id, model.mesh_vert[adr : adr + int(model.mesh_vertnum[mesh_id])])
     plugin = ScenePlugin(model, data, handles)
     return model, data, plugin
 
