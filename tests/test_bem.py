@@ -169,6 +169,22 @@ def test_sparse_and_dense_forms_agree(compliance):
     np.testing.assert_allclose(dense_u.ravel(), reference, rtol=0, atol=1e-6 * np.abs(reference).max())
 
 
+def test_displacement_at_reads_the_same_operator(compliance):
+    """The displacement at a few vertices (the coupling's external loads at its contact points)
+    equals the whole field's there: the same float32 operator entries, summed in another order
+    (float32 rounding, 1e-6 of the largest), zero at held vertices; loads on held vertices go
+    into the support in both."""
+    rng = np.random.default_rng(5)
+    n = len(compliance.fixed)
+    idx = np.r_[rng.choice(n, 6, replace=False), np.flatnonzero(compliance.fixed)[:2]]
+    f = rng.normal(size=(len(idx), 3))
+    at = np.r_[rng.choice(n, 9, replace=False), np.flatnonzero(compliance.fixed)[:1]]
+    whole = compliance.displacement(f, indices=idx)
+    part = compliance.displacement_at(at, idx, f)
+    np.testing.assert_allclose(part, whole[at], rtol=0, atol=1e-6 * np.abs(whole).max())
+    assert np.all(part[-1] == 0.0)
+
+
 def test_cache_is_keyed_without_young_modulus(compliance, monkeypatch):
     vertices, faces, fixed = compliance.vertices, compliance.faces, compliance.fixed
     monkeypatch.setattr(bem, "_unit_compliance", lambda *a: pytest.fail("recomputed despite cache"))

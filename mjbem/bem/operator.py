@@ -603,6 +603,22 @@ class Compliance:
                      self._unit_flat, out)
         return out
 
+    def displacement_at(self, vertices, indices, forces) -> np.ndarray:
+        """Fast path without checks: displacements (m) at ``vertices (v,)`` only, caused by
+        nodal ``forces (k, 3)`` (N) on ``indices (k,)``: the operator's rows of the loaded
+        vertices, read at the columns of ``vertices`` (the cost grows with ``k v``, not with
+        the organ). ``(v, 3)`` float, zero on fixed vertices (and for loads on them)."""
+        position = self._position[indices]
+        loaded = position >= 0
+        rows = (3 * position[loaded, None] + np.arange(3)).ravel()
+        at = self._position[np.asarray(vertices, dtype=np.int64)]
+        free = at >= 0
+        cols = (3 * at[free, None] + np.arange(3)).ravel()
+        data = (np.asarray(forces)[loaded] * (1.0 / self.young_modulus)).astype(np.float32).ravel()
+        u = np.zeros((len(at), 3))
+        u[free] = (data @ self._unit[np.ix_(rows, cols)]).reshape(-1, 3)
+        return u
+
     def matrix(self) -> np.ndarray:
         """The compliance in vertex order, ``(3 n, 3 n)`` float64, ``u = matrix @ f`` (m/N).
 

@@ -693,8 +693,11 @@ class OrganCoupling:
         return z, K, iters, active
 
     def _external_displacement(self, ids) -> np.ndarray:
-        """Displacement (m, organ frame) of contact points ``ids`` due to the external loads."""
+        """Displacement (m, organ frame) of contact points ``ids`` due to the external loads:
+        the operator read at their face corners only (particles = vertices)."""
         ep, ef = self._external
-        u = self.C.response.displacement(ef, indices=ep)       # (n, 3), particles = vertices
         pts = self.points
-        return np.einsum("pk,pkj->pj", pts.weights[ids], u[pts.corners[ids]])
+        corners = pts.corners[ids]
+        verts, slot = np.unique(corners, return_inverse=True)
+        u = self.C.response.displacement_at(verts, ep, ef)
+        return np.einsum("pk,pkj->pj", pts.weights[ids], u[slot.reshape(corners.shape)])
