@@ -33,7 +33,7 @@ from mjbem.organ.loads import (NO_LOAD, NodalLoad, TargetMap, check_barycentric,
 from mjbem.organ.material import PRESETS, Material
 from mjbem.organ.springs import SpringLayer
 from mjbem.surfaces.interp import barycentric_map
-from mjbem.surfaces.meshcheck import signed_volume
+from mjbem.surfaces.meshcheck import organ_surface_arrays, signed_volume
 from mjbem.surfaces.particles import particle_area_shares
 
 __all__ = ["Organ", "OrganState", "SETTLE_TOLERANCE", "SETTLE_CHECK_INTERVAL"]
@@ -57,49 +57,6 @@ def _as_readonly(array: np.ndarray) -> np.ndarray:
     view = array.view()
     view.flags.writeable = False
     return view
-
-
-def _surface_arrays(surfaces):
-    """Pull what the organ needs out of an ``OrganSurfaces``-like object (duck-typed).
-
-    Expects ``surfaces.coarse`` (``.vertices``, ``.faces``), ``surfaces.particles`` with
-    ``.positions (p, 3)``, ``.face (p,)`` and ``.barycentric (p, 3)``, and optionally
-    ``surfaces.fine`` and a particle -> render map.
-    """
-    try:
-        coarse = surfaces.coarse
-        particles = surfaces.particles
-        vertices = np.asarray(coarse.vertices, dtype=float)
-        faces = np.asarray(coarse.faces, dtype=np.int64)
-        positions = np.asarray(particles.positions, dtype=float)
-        face = np.asarray(particles.face, dtype=np.int64)
-        bary = np.asarray(particles.barycentric, dtype=float)
-    except AttributeError as exc:
-        raise TypeError(
-            "surfaces must provide .coarse (.vertices, .faces) and .particles (.positions, .face, "
-            f".barycentric), like mjbem.surfaces.build.OrganSurfaces; {exc}"
-        ) from None
-    p = len(positions)
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"coarse mesh must be (n, 3) vertices and (f, 3) faces; got "
-                         f"{vertices.shape} and {faces.shape}")
-    if positions.shape != (p, 3) or face.shape != (p,) or bary.shape != (p, 3):
-        raise ValueError(
-            f"particles need positions (p, 3), face (p,), barycentric (p, 3); got "
-            f"{positions.shape}, {face.shape}, {bary.shape}"
-        )
-    if p == 0:
-        raise ValueError("the organ has no particles")
-    if face.min() < 0 or face.max() >= len(faces):
-        raise ValueError(f"particle faces must index the {len(faces)} coarse faces; got "
-                         f"{face.min()}..{face.max()}")
-    fine = getattr(surfaces, "fine", None)
-    render_map = None
-    for name in ("particles_to_render", "render_map", "kernel_map", "particle_to_fine"):
-        render_map = getattr(surfaces, name, None)
-        if render_map is not None:
-            break
-    return vertices, faces, positions, face, bary, fine, render_map
 
 
 class Organ:
@@ -178,7 +135,7 @@ class Organ:
         material = Material.porcine_liver() if material is None else material
         if not isinstance(material, Material):
             raise TypeError(f"material must be a mjbem.Material, got {type(material).__name__}")
-        vertices, faces, positions, face, bary, fine, own_map = _surface_arrays(surfaces)
+        vertices, faces, positions, face, bary, fine, own_map = organ_surface_arrays(surfaces)
         self.surfaces = surfaces
         n, p = len(vertices), len(positions)
         self.n_vertices, self.n_particles = n, p

@@ -30,6 +30,7 @@ __all__ = [
     "check_material",
     "check_fixed",
     "signed_volume",
+    "organ_surface_arrays",
 ]
 
 #: A triangle is degenerate when its area is below ``AREA_RTOL * mean_edge_length**2``. A well
@@ -392,3 +393,47 @@ def check_surface(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
             "(e.g. faces[:, ::-1])"
         )
     return vertices, faces
+
+
+def organ_surface_arrays(surfaces):
+    """What :class:`mjbem.organ.organ.Organ` needs of an ``OrganSurfaces``-like object
+    (duck-typed), checked: ``vertices, faces, positions, face, barycentric, fine, render_map``.
+
+    Expects ``surfaces.coarse`` (``.vertices``, ``.faces``), ``surfaces.particles`` with
+    ``.positions (p, 3)``, ``.face (p,)`` and ``.barycentric (p, 3)``, and optionally
+    ``surfaces.fine`` and a particle -> render map.
+    """
+    try:
+        coarse = surfaces.coarse
+        particles = surfaces.particles
+        vertices = np.asarray(coarse.vertices, dtype=float)
+        faces = np.asarray(coarse.faces, dtype=np.int64)
+        positions = np.asarray(particles.positions, dtype=float)
+        face = np.asarray(particles.face, dtype=np.int64)
+        bary = np.asarray(particles.barycentric, dtype=float)
+    except AttributeError as exc:
+        raise TypeError(
+            "surfaces must provide .coarse (.vertices, .faces) and .particles (.positions, .face, "
+            f".barycentric), like mjbem.surfaces.build.OrganSurfaces; {exc}"
+        ) from None
+    p = len(positions)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"coarse mesh must be (n, 3) vertices and (f, 3) faces; got "
+                         f"{vertices.shape} and {faces.shape}")
+    if positions.shape != (p, 3) or face.shape != (p,) or bary.shape != (p, 3):
+        raise ValueError(
+            f"particles need positions (p, 3), face (p,), barycentric (p, 3); got "
+            f"{positions.shape}, {face.shape}, {bary.shape}"
+        )
+    if p == 0:
+        raise ValueError("the organ has no particles")
+    if face.min() < 0 or face.max() >= len(faces):
+        raise ValueError(f"particle faces must index the {len(faces)} coarse faces; got "
+                         f"{face.min()}..{face.max()}")
+    fine = getattr(surfaces, "fine", None)
+    render_map = None
+    for name in ("particles_to_render", "render_map", "kernel_map", "particle_to_fine"):
+        render_map = getattr(surfaces, name, None)
+        if render_map is not None:
+            break
+    return vertices, faces, positions, face, bary, fine, render_map
