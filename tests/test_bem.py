@@ -198,8 +198,10 @@ def test_corrupt_cache_is_reported_and_recomputed(compliance):
     from mjbem.bem import cache
 
     vertices, faces, fixed = compliance.vertices, compliance.faces, compliance.fixed
+    # the quarter held by a vertex mask has a staircase edge: the plain treatment, in the key
+    assert not bem.held_edge_is_smooth(vertices, faces, fixed)
     key = cache.cache_key("compliance", bem.METHOD_VERSION, bem.STORAGE_VERSION, vertices, faces,
-                          fixed, 0.45)
+                          fixed, 0.45, "plain held edge")
     assert compliance.cache_key == key
     # The fixture maps the cached file: keep a private copy before damaging it in place.
     reference = np.array(compliance._unit)

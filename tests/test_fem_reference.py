@@ -19,6 +19,7 @@ pytest.importorskip("skfem")
 pytest.importorskip("tetgen")
 
 from mjbem.reference import fem as fr  # noqa: E402
+from mjbem.bem import operator as bem  # noqa: E402
 from mjbem.bem.kelvin import point_force_field  # noqa: E402
 from mjbem.surfaces.shapes import geodesic_sphere, organ_like, organ_map  # noqa: E402
 
@@ -353,3 +354,35 @@ def test_graded_bem_matches_fem(graded_reference):
     # falls at order 1-2 in h: 6.7 % at 830 vertices, 4.4 % at 1248, 2.9 % at 2604).
     uniform = _bem_error(problem, sol, *problem.surface(7, conforming=True))
     assert uniform > 3 * graded
+
+
+# --------------------------------------------------------------------------------------------
+# the held region's edge: split where the mesh follows it, plain on a vertex-held staircase
+# --------------------------------------------------------------------------------------------
+
+
+def test_held_edge_smoothness_tells_conforming_from_staircase():
+    """The graded mesh conforms to the clamp plane (its held boundary turns 4-5 deg per edge):
+    split; the plain mesh holds whole vertices short of it (a staircase, 40-60 deg): plain."""
+    problem = fr.ClampPatchProblem("organ")
+    plain = problem.surface(5)
+    graded = problem.surface(5, graded=True)
+    assert not bem.held_edge_is_smooth(*plain, problem.clamped(plain[0]))
+    assert bem.held_edge_is_smooth(*graded, problem.clamped(graded[0]))
+    with pytest.raises(ValueError, match="held_edge must be one of"):
+        bem.solve_mixed(*plain, problem.clamped(plain[0]), np.zeros_like(plain[0]),
+                        problem.traction(plain[0]), 1.0, 0.3, held_edge="both")
+
+
+@pytest.mark.slow  # the default FEM reference on a 1212-vertex plain mesh, per nu
+@pytest.mark.parametrize("nu", (0.3, 0.49))
+def test_vertex_held_mesh_is_accurate_without_the_split(nu):
+    """Issue 12's case: a held set given as a vertex mask on a mesh that does not follow the held
+    plane (the organ-like clamp benchmark's plain mesh, 1212 vertices). The default (``auto``:
+    no split on a staircase edge) is within 3 % of the converged FEM (measured 1.7 / 1.9 % at
+    nu 0.3 / 0.49); the split, made for conforming meshes, is not (measured 6.8 / 6.7 %)."""
+    problem = fr.ClampPatchProblem("organ")
+    auto = fr.bem_vs_fem_error(problem, 11, 100e3, nu)
+    split = fr.bem_vs_fem_error(problem, 11, 100e3, nu, held_edge="split")
+    assert auto < 0.03, f"nu {nu}: {100 * auto:.2f} % against the FEM"
+    assert split > 2 * auto, f"nu {nu}: split {100 * split:.2f} %, auto {100 * auto:.2f} %"

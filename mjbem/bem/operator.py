@@ -11,6 +11,16 @@ side (zero for the compliance, whose loads are forces on free vertices). Without
 reaction is smeared over the free faces along the clamp edge, which roughly doubles the error
 there (see ``shared/DESIGN.md``).
 
+The split needs a held region whose boundary the mesh follows (a conforming mesh,
+:mod:`mjbem.surfaces.conform`). A held set that is a vertex mask on a mesh that does not follow
+it has a staircase boundary, and there the split hurts: on the organ-like clamp benchmark at 1212
+vertices (``mjbem.reference.fem.ClampPatchProblem``, plain mesh) the error against the FEM is
+6.8 % with the split and 1.7 % without; on the liver's own vertex-held mesh at 1200 vertices
+6.8 / 5.7 % against 1.8 / 1.8 % (nu 0.3 / 0.49); on the conforming mesh the split halves the
+error (1.7 % against 3.4 %). ``held_edge="auto"`` (the default of :func:`solve_mixed` and
+:meth:`Compliance.build`) therefore splits only along a smooth boundary
+(:func:`held_edge_is_smooth`: its mean turning angle below :data:`SMOOTH_EDGE_TURN`).
+
 Collocating the Somigliana identity at every vertex ``i`` gives ``H u = G t`` with
 
 - ``G[i, j] = integral u*(x_i, y) phi_j(y) dGamma`` and ``H[i, j] = integral p*(x_i, y) phi_j(y)``
@@ -54,10 +64,18 @@ from mjbem.bem.kelvin import shear_modulus
 from mjbem.checks import check_material
 from mjbem.constants import TINY
 
-__all__ = ["solve_mixed", "Compliance", "assemble", "METHOD_VERSION"]
+__all__ = ["solve_mixed", "Compliance", "assemble", "METHOD_VERSION", "HELD_EDGES",
+           "held_edge_is_smooth", "SMOOTH_EDGE_TURN"]
 
 #: Bumped whenever the discretisation changes: part of the cache key of precomputed operators.
 METHOD_VERSION = "vertex-collocation-linear-split-edge/1"
+#: Treatments of the held region's edge: ``split`` (two tractions at its vertices), ``plain``
+#: (one), ``auto`` (split where the edge is smooth: :func:`held_edge_is_smooth`).
+HELD_EDGES = ("auto", "split", "plain")
+#: Mean turning angle (degrees) of the held region's boundary below which it counts as smooth:
+#: measured 4-5 deg on meshes that conform to a held plane, 40-60 deg on vertex masks (staircase
+#: boundaries: the shipped liver 40, the kidney 48, the clamp benchmark's plain mesh 41).
+SMOOTH_EDGE_TURN = 20.0
 #: Bumped whenever what a cache entry holds changes (array names, layout): also in the key.
 STORAGE_VERSION = 2
 
@@ -108,13 +126,52 @@ class _Surface:
         return len(self.vertices)
 
 
-def traction_nodes(faces: np.ndarray, fixed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def held_edge_is_smooth(vertices, faces, fixed) -> bool:
+    """Whether the held region's boundary is a smooth path on the mesh (a mesh that conforms to
+    it) rather than a staircase (a vertex mask on a mesh that does not): the mean angle between
+    successive edges along the boundary of the held faces is below :data:`SMOOTH_EDGE_TURN`.
+    True when there are no held faces (nothing to split)."""
+    vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    fixed = np.asarray(fixed, dtype=bool)
+    held = fixed[faces].all(axis=1)
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    on_held = np.tile(held, 3)
+    n = len(vertices)
+    code = directed[:, 0] * n + directed[:, 1]
+    held_code = set(code[on_held].tolist())
+    # the held faces' edges whose twin is not on a held face: the boundary, oriented
+    boundary = [(a, b) for (a, b), c in zip(directed[on_held].tolist(), code[on_held].tolist())
+                if b * n + a not in held_code]
+    following = dict(boundary)
+    turns = []
+    for a, b in boundary:
+        c = following.get(b)
+        if c is None:
+            continue
+        u, w = vertices[b] - vertices[a], vertices[c] - vertices[b]
+        cos = float(u @ w) / max(float(np.linalg.norm(u) * np.linalg.norm(w)), TINY)
+        turns.append(np.degrees(np.arccos(min(1.0, max(-1.0, cos)))))
+    return not turns or float(np.mean(turns)) < SMOOTH_EDGE_TURN
+
+
+def _split_edge(vertices, faces, fixed, held_edge: str) -> bool:
+    if held_edge not in HELD_EDGES:
+        raise ValueError(f"held_edge must be one of {HELD_EDGES}; got {held_edge!r}")
+    if held_edge == "auto":
+        return held_edge_is_smooth(vertices, faces, fixed)
+    return held_edge == "split"
+
+
+def traction_nodes(faces: np.ndarray, fixed: np.ndarray, split: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Traction node of every face corner, with the traction split at the held region's edge.
 
     Parameters
     ----------
     faces : (f, 3) int
     fixed : (n,) bool
+    split : bool
+        Split the edge (False: one traction per vertex, ``edge`` empty).
 
     Returns
     -------
@@ -125,6 +182,8 @@ def traction_nodes(faces: np.ndarray, fixed: np.ndarray) -> tuple[np.ndarray, np
         Fixed vertices that carry a second, free-side traction value.
     """
     n = len(fixed)
+    if not split:
+        return faces.copy(), np.zeros(0, np.int64)
     held_face = fixed[faces].all(axis=1)
     touches_held = np.zeros(n, bool)
     touches_held[faces[held_face].ravel()] = True
@@ -324,7 +383,8 @@ def _mixed_matrix(H, G, fixed):
     return A
 
 
-def solve_mixed(vertices, faces, fixed, u_fixed, t_free, young_modulus, poisson_ratio):
+def solve_mixed(vertices, faces, fixed, u_fixed, t_free, young_modulus, poisson_ratio, *,
+                held_edge: str = "auto"):
     """Solve the mixed elastostatic boundary value problem on a closed surface.
 
     Parameters
@@ -346,6 +406,8 @@ def solve_mixed(vertices, faces, fixed, u_fixed, t_free, young_modulus, poisson_
         Young's modulus E > 0 (Pa).
     poisson_ratio : float
         Poisson ratio in (-1, 0.5]; 0.5 (incompressible) included.
+    held_edge : {"auto", "split", "plain"}
+        The held region's edge (module docstring): split where it is smooth (default).
 
     Returns
     -------
@@ -361,7 +423,7 @@ def solve_mixed(vertices, faces, fixed, u_fixed, t_free, young_modulus, poisson_
     u_fixed = _rows(as_points, "u_fixed", u_fixed, n, fixed)
     t_given = np.asarray(t_free, dtype=float)
     t_free = _rows(as_points, "t_free", t_free, n, ~fixed)
-    corner_node, edge = traction_nodes(faces, fixed)
+    corner_node, edge = traction_nodes(faces, fixed, _split_edge(vertices, faces, fixed, held_edge))
     t_edge = np.nan_to_num(t_given[edge], nan=0.0, posinf=0.0, neginf=0.0)
     H, G = assemble(vertices, faces, nu, corner_node)
     mu = shear_modulus(E, nu)
@@ -443,7 +505,8 @@ class Compliance:
     # -- construction ------------------------------------------------------------------------
 
     @classmethod
-    def build(cls, vertices, faces, fixed, young_modulus, poisson_ratio, *, cache=True):
+    def build(cls, vertices, faces, fixed, young_modulus, poisson_ratio, *, cache=True,
+              held_edge: str = "auto"):
         """Assemble and invert the BEM system (or load it from the cache).
 
         Parameters
@@ -459,21 +522,26 @@ class Compliance:
             In (-1, 0.5].
         cache : bool
             Load from and store to the on-disk cache (:mod:`mjbem.bem.cache`); the key covers the
-            mesh, the fixed set, ``nu`` and :data:`METHOD_VERSION`, not ``E``.
+            mesh, the fixed set, ``nu``, the held edge's treatment and :data:`METHOD_VERSION`,
+            not ``E``.
+        held_edge : {"auto", "split", "plain"}
+            The held region's edge (module docstring): split where it is smooth (default).
 
         Returns
         -------
         Compliance
         """
         vertices, faces, fixed, E, nu = _validated(vertices, faces, fixed, young_modulus, poisson_ratio)
+        split = _split_edge(vertices, faces, fixed, held_edge)
         key = None
         if cache:
             from mjbem.bem import cache as disk
 
+            edge = () if split else ("plain held edge",)    # split operators keep their keys
             key = disk.cache_key("compliance", METHOD_VERSION, STORAGE_VERSION, vertices, faces, fixed,
-                                 float(nu))
-        unit, timings = _cached(key, lambda: _unit_compliance(vertices, faces, fixed, nu),
-                                {"n": len(vertices), "nu": float(nu)})
+                                 float(nu), *edge)
+        unit, timings = _cached(key, lambda: _unit_compliance(vertices, faces, fixed, nu, split),
+                                {"n": len(vertices), "nu": float(nu), "split": split})
         compliance = cls(vertices, faces, fixed, unit, E, nu)
         compliance.timings = timings
         compliance.cache_key = key
@@ -653,7 +721,7 @@ def _cached(key, compute, meta):
     return (hit[0]["unit"] if hit is not None else unit), timings
 
 
-def _unit_compliance(vertices, faces, fixed, nu):
+def _unit_compliance(vertices, faces, fixed, nu, split=True):
     """``Xi^T`` for E = 1 Pa and the precompute timings.
 
     Returns
@@ -668,7 +736,7 @@ def _unit_compliance(vertices, faces, fixed, nu):
     from mjbem.progress import Progress
 
     n = len(vertices)
-    corner_node, _ = traction_nodes(faces, fixed)
+    corner_node, _ = traction_nodes(faces, fixed, split)
     with Progress("BEM precompute", n + 2) as bar:
         start = time.perf_counter()
         H, G = assemble(vertices, faces, nu, corner_node, progress=bar.advance)

@@ -1183,7 +1183,7 @@ def relative_l2(u, reference, mask=None) -> float:
 def bem_vs_fem_error(problem: ClampPatchProblem, frequency: int, young_modulus: float,
                      poisson_ratio: float, *, refinement: int = DEFAULT_REFINEMENT,
                      extrapolate: bool = False, conforming: bool = False,
-                     graded: bool = False) -> float:
+                     graded: bool = False, held_edge: str = "auto") -> float:
     """Relative L2 error of the BEM surface displacement against the FEM reference.
 
     The BEM (:func:`mjbem.bem.operator.solve_mixed`) is solved on ``problem.surface(frequency,
@@ -1191,14 +1191,16 @@ def bem_vs_fem_error(problem: ClampPatchProblem, frequency: int, young_modulus: 
     ``u_fixed = 0`` and ``t_free = problem.traction`` at the vertices; the error is
     ``|u_bem - u_fem| / |u_fem|`` over the free vertices. The graded mesh solves the same
     continuum problem as the FEM (the held region is exactly ``x <= x_clamp``) and resolves the
-    clamp edge; on a plain mesh the held region ends short of the clamp plane.
+    clamp edge; on a plain mesh the held region ends short of the clamp plane. ``held_edge``:
+    the BEM's treatment of the held region's edge (:func:`mjbem.bem.operator.solve_mixed`).
     """
     from mjbem.bem import operator as bem
 
     vertices, faces = problem.surface(frequency, conforming=conforming, graded=graded)
     fixed = problem.clamped(vertices)
     u_bem, _ = bem.solve_mixed(vertices, faces, fixed, np.zeros_like(vertices),
-                               problem.traction(vertices), young_modulus, poisson_ratio)
+                               problem.traction(vertices), young_modulus, poisson_ratio,
+                               held_edge=held_edge)
     u_fem = reference_displacement(problem, young_modulus, poisson_ratio, vertices,
                                    refinement=refinement, extrapolate=extrapolate)
     return relative_l2(u_bem, u_fem, ~fixed)
