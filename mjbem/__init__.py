@@ -15,24 +15,13 @@ The house, one part of the step per subpackage:
 __version__ = "0.1.0"
 
 # Public classes, imported on first use so that ``import mjbem`` stays light.
+from mjbem._lazy import lazy_attributes  # noqa: E402
+
 _LAZY = {
-    "Organ": "organ",
-    "Material": "organ",
-    "SpringLayer": "organ",
-    "load_scene": "plugin",
+    "Organ": "mjbem.organ",
+    "Material": "mjbem.organ",
+    "SpringLayer": "mjbem.organ",
+    "load_scene": "mjbem.plugin",
 }
 
-
-def __getattr__(name: str):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'mjbem' has no attribute {name!r}")
-    import importlib
-
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+__getattr__, __dir__ = lazy_attributes(__name__, _LAZY)

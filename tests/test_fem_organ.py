@@ -14,12 +14,14 @@ Tolerances, and why:
   conforming mesh (``coarse_surface(800)``, mjbem.surfaces.conform: edges follow the held region's
   boundary, held = on it or inside by the fine surface's normals, as the FEM decides): measured
   7.0 % (6.3 % against the default level 2; 3.3-4.1 % at 1200 vertices). On the plain
-  vertex-held mesh (``conforming=False``) it is 12.5 % (12.2 %): there the held region's edge
-  lies up to half an edge from the true boundary, and the kidney's posterior rule (normal within
-  26 degrees of -z on a nearly flat surface) is very sensitive to the coarse normals. Asserted:
-  below the goal's 5 % at 1200 vertices carried to 800 at first order, plus the quick
-  reference's own uncertainty (the change between its levels 0 and 1, computed in the test);
-  and at least 1.3x closer than the plain mesh.
+  vertex-held mesh (``conforming=False``) it was 12.5 % (12.2 %) with the traction split at the
+  held edge: there the held region's edge lies up to half an edge from the true boundary (a
+  staircase), and the kidney's posterior rule (normal within 26 degrees of -z on a nearly flat
+  surface) is very sensitive to the coarse normals; without the split (the default on such an
+  edge, ``held_edge="auto"``) 7.2 %. Asserted: below the goal's 5 % at 1200 vertices carried to
+  800 at first order, plus the quick reference's own uncertainty (the change between its levels
+  0 and 1, computed in the test), for the conforming mesh and the plain one without the split;
+  and the conforming mesh at least 1.3x closer than the plain one with it.
 """
 
 from __future__ import annotations
@@ -144,10 +146,15 @@ def test_bem_on_the_kidney_against_the_quick_reference(kidney, quick_solutions):
     reference_change = relative_l2(u0, u1, ~cfixed)
     bound = 0.05 * np.sqrt(1200 / 800) + reference_change
     assert error < bound, (error, reference_change)
-    # The conforming mesh is what makes that possible: the plain vertex-held mesh of the same
-    # size puts the held region's edge up to half an edge off the true boundary, and is much
-    # further off. 1.3x: a clear margin over the noise of one remeshing, well below the gap
-    # the module docstring reports.
+    # The plain vertex-held mesh of the same size puts the held region's edge up to half an edge
+    # off the true boundary, a staircase: with the traction split made for conforming meshes it
+    # is much further off (1.3x: a clear margin over the noise of one remeshing, well below the
+    # gap the module docstring reports); without it (held_edge="auto" on a staircase edge,
+    # mjbem.bem.operator) it meets the same bound (measured 7.2 % against the conforming 7.4 %).
     pv, pf, pfixed = kidney.coarse_surface(800, conforming=False)
-    pu = Compliance.build(pv, pf, pfixed, 1.0, 0.3).displacement(kidney.nodal_forces(pv, pf, pfixed))
-    assert relative_l2(pu, quick_solutions[1].displacement(pv), ~pfixed) > 1.3 * error
+    pforces = kidney.nodal_forces(pv, pf, pfixed)
+    pref = quick_solutions[1].displacement(pv)
+    split = Compliance.build(pv, pf, pfixed, 1.0, 0.3, held_edge="split").displacement(pforces)
+    auto = Compliance.build(pv, pf, pfixed, 1.0, 0.3).displacement(pforces)
+    assert relative_l2(split, pref, ~pfixed) > 1.3 * error
+    assert relative_l2(auto, pref, ~pfixed) < bound

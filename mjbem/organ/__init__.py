@@ -9,24 +9,14 @@
 - :mod:`~mjbem.organ.anatomy`: the synthetic liver and kidney behind ``models/``.
 """
 
+from mjbem._lazy import lazy_attributes
+
 _LAZY = {"Material": "mjbem.organ.material", "Organ": "mjbem.organ.organ",
          "OrganState": "mjbem.organ.organ", "SpringLayer": "mjbem.organ.springs"}
 
 __all__ = ["Material", "Organ", "OrganState", "SpringLayer"]
 
 
-def __getattr__(name: str):
-    # imported on first use, so that importing one module of this package (a compiled kernel
-    # for the background compile, mjbem.compiling) does not import all of it
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import importlib
-
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+# imported on first use, so that importing one module of this package (a compiled kernel for
+# the background compile, mjbem.compiling) does not import all of it
+__getattr__, __dir__ = lazy_attributes(__name__, _LAZY)

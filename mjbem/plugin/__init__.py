@@ -20,23 +20,13 @@ One idea per module, in the order one step uses them (:meth:`OrganCoupling.step
 - :mod:`~mjbem.plugin.kernels`, :mod:`~mjbem.plugin.solve_kernels`: the compiled kernels.
 """
 
+from mjbem._lazy import lazy_attributes
+
 _LAZY = {"load_scene": "mjbem.plugin.scene", "ScenePlugin": "mjbem.plugin.scene"}
 
 __all__ = ["load_scene", "ScenePlugin"]
 
 
-def __getattr__(name: str):
-    # imported on first use, so that importing one module of this package (a compiled kernel
-    # for the background compile, mjbem.compiling) does not import all of it
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import importlib
-
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+# imported on first use, so that importing one module of this package (a compiled kernel for
+# the background compile, mjbem.compiling) does not import all of it
+__getattr__, __dir__ = lazy_attributes(__name__, _LAZY)
