@@ -17,7 +17,9 @@ SCENE = Path(__file__).resolve().parents[1] / "models" / "scenes" / "liver.xml"
 SCALE = 0.004            # m at the map's top: about the press's largest displacement
 
 
-def _pressed():
+@pytest.fixture(scope="module")
+def pressed():
+    """The liver scene, pressed; each test sets the colouring it needs and turns it off."""
     model, data, plugin = mjbem.load_scene(SCENE)
     h = plugin.organs["liver"]
     adr, n = int(model.mesh_vertadr[h.mesh_id]), int(model.mesh_vertnum[h.mesh_id])
@@ -35,8 +37,8 @@ def test_colour_table_runs_through_the_anchors():
     assert colour_table().shape == (TEXTURE_WIDTH, 3)
 
 
-def test_texture_coordinates_are_the_displacement():
-    model, data, plugin, h, rest, rows = _pressed()
+def test_texture_coordinates_are_the_displacement(pressed):
+    model, data, plugin, h, rest, rows = pressed
     plain = (int(model.geom_matid[h.geom_id]), model.geom_rgba[h.geom_id].copy())
     plugin.colour_by_displacement("liver", SCALE)
     plugin.update_render_mesh()
@@ -54,8 +56,8 @@ def test_texture_coordinates_are_the_displacement():
 
 
 @pytest.mark.parametrize("scale", [0.0, -1e-3, float("nan")])
-def test_a_bad_scale_is_an_error(scale):
-    model, data, plugin = mjbem.load_scene(SCENE)
+def test_a_bad_scale_is_an_error(pressed, scale):
+    plugin = pressed[2]
     with pytest.raises(ValueError, match="scale must be finite and > 0"):
         plugin.colour_by_displacement("liver", scale)
 
@@ -68,10 +70,10 @@ def _colour_map_share(image, organ_pixels):
     return float(np.mean((g > 0.75 * r) | (b > 0.75 * r)))
 
 
-def test_frames_show_the_colour_map():
+def test_frames_show_the_colour_map(pressed):
     import mujoco
 
-    model, data, plugin, h, rest, rows = _pressed()
+    model, data, plugin, h, rest, rows = pressed
     try:
         renderer = mujoco.Renderer(model, 240, 320)
     except Exception as exc:  # no GL backend on this machine
@@ -87,4 +89,6 @@ def test_frames_show_the_colour_map():
         plugin.update_render_mesh(renderer)
         renderer.update_scene(data, camera="laparoscope")
         shares.append(_colour_map_share(renderer.render(), organ_pixels))
+    plugin.colour_by_displacement("liver", None)
+    renderer.close()
     assert shares[0] < 0.2 and shares[1] > 0.9, shares

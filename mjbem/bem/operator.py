@@ -649,6 +649,16 @@ class Compliance:
         u[self.free] = self.free_displacement(indices, forces).reshape(-1, 3)
         return u
 
+    def _loaded_rows(self, indices, forces):
+        """The operator rows of the free loaded vertices (int32) and their forces over ``E``
+        (float32), in the same order: what a product with the operator reads (loads on held
+        vertices go into the support)."""
+        position = self._position[indices]
+        loaded = position >= 0
+        rows = (3 * position[loaded, None] + np.arange(3)).astype(np.int32).ravel()
+        data = (np.asarray(forces)[loaded] * (1.0 / self.young_modulus)).astype(np.float32).ravel()
+        return rows, data
+
     def free_displacement(self, indices, forces) -> np.ndarray:
         """Fast path without checks: ``(3 n_free,)`` float32 displacements of the free vertices.
 
@@ -659,10 +669,7 @@ class Compliance:
         forces : (k, 3) float
             Their forces (N).
         """
-        position = self._position[indices]
-        loaded = position >= 0
-        rows = (3 * position[loaded, None] + np.arange(3)).astype(np.int32).ravel()
-        data = (np.asarray(forces)[loaded] * (1.0 / self.young_modulus)).astype(np.float32).ravel()
+        rows, data = self._loaded_rows(indices, forces)
         m = self._unit.shape[1]
         if _csr_matvecs is None:  # pragma: no cover
             return data @ self._unit[rows]
@@ -676,13 +683,10 @@ class Compliance:
         nodal ``forces (k, 3)`` (N) on ``indices (k,)``: the operator's rows of the loaded
         vertices, read at the columns of ``vertices`` (the cost grows with ``k v``, not with
         the organ). ``(v, 3)`` float, zero on fixed vertices (and for loads on them)."""
-        position = self._position[indices]
-        loaded = position >= 0
-        rows = (3 * position[loaded, None] + np.arange(3)).ravel()
+        rows, data = self._loaded_rows(indices, forces)
         at = self._position[np.asarray(vertices, dtype=np.int64)]
         free = at >= 0
         cols = (3 * at[free, None] + np.arange(3)).ravel()
-        data = (np.asarray(forces)[loaded] * (1.0 / self.young_modulus)).astype(np.float32).ravel()
         u = np.zeros((len(at), 3))
         u[free] = (data @ self._unit[np.ix_(rows, cols)]).reshape(-1, 3)
         return u

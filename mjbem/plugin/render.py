@@ -8,9 +8,9 @@ Colouring
 
 MuJoCo meshes have no per-vertex colours, but they have texture coordinates: the render mesh
 carries one per vertex, a 2-D texture holds the colour map along ``u``, and colouring writes
-``u = min(|displacement| / scale, 1)`` per vertex (on the texels' centres) into ``model.mesh_texcoord`` with each render
-update (the texture coordinates go to the GPU with the mesh's upload). Off, the geom has no
-material and its own colour, as before.
+``u = min(|displacement| / scale, 1)`` per vertex (on the texels' centres) into
+``model.mesh_texcoord`` with each render update (the texture coordinates go to the GPU with the
+mesh's upload). Off, the geom has no material and its own colour, as before.
 
 The map is viridis (perceptually uniform, readable in grey and by colour-blind viewers), from
 its published anchor colours, so that a colour bar drawn with :func:`colour_table` matches the
@@ -77,7 +77,7 @@ class DisplacementColours:
     def __init__(self, model, mesh_id: int, geom_id: int, rest):
         import mujoco
 
-        self.mesh_id, self.geom_id = int(mesh_id), int(geom_id)
+        self.geom_id = int(geom_id)
         self.rest = np.array(rest, dtype=float)
         self.material = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, MAP_NAME)
         adr, num = int(model.mesh_texcoordadr[mesh_id]), int(model.mesh_texcoordnum[mesh_id])

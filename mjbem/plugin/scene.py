@@ -15,8 +15,9 @@ its ``data`` holds ``key=value`` pairs separated by ``;``::
 Plain MuJoCo loads such a file unchanged (``<custom>`` text is inert); :func:`load_scene` reads
 the entries and adds each organ to the model with :class:`mujoco.MjSpec` before compiling:
 its collision surface where another body can reach it (a flex, :mod:`mjbem.plugin.collision`),
-its render mesh (a mesh geom on a static body ``mjbem_NAME``), and 3-D user sensors ``NAME_force`` (force the organ exerts on all
-its instruments) and ``NAME_INSTRUMENT_force`` (on each), in newtons, world frame.
+its render mesh (a mesh geom on a static body ``mjbem_NAME``), and 3-D user sensors
+``NAME_force`` (force the organ exerts on all its instruments) and ``NAME_INSTRUMENT_force`` (on
+each), in newtons, world frame.
 
 Organ keys (all but ``model`` optional):
 
@@ -42,8 +43,9 @@ Organ keys (all but ``model`` optional):
     Colour of the render mesh.
 ``collision_surface``
     ``auto`` (default: the organ gets its flex collision surface only when a geom of a moving
-    body other than the instruments collides with organs, :func:`mjbem.plugin.collision.geoms_reaching`;
-    the flex costs MuJoCo's step 36-64 us), ``on`` or ``off``.
+    body other than the instruments collides with organs,
+    :func:`mjbem.plugin.collision.geoms_reaching`; the flex costs MuJoCo's step 36-64 us),
+    ``on`` or ``off``.
 
 Instrument keys: ``body`` (its root body: every collidable sphere, capsule, ellipsoid, cylinder
 or box geom in its subtree touches organs) and, for a grasper, ``jaws`` (its two jaw bodies).
@@ -98,6 +100,8 @@ ORGAN_PREFIX = "mjbem:organ:"
 INSTRUMENT_PREFIX = "mjbem:instrument:"
 _MATERIAL_KEYS = ("young_modulus", "poisson_ratio", "density", "stiffness", "damping")
 _DEFAULT_RGBA = (0.55, 0.18, 0.14, 1.0)
+#: Values of the organ key ``collision_surface`` (module docstring).
+COLLISION_SURFACES = ("auto", "on", "off")
 
 
 @dataclasses.dataclass
@@ -213,7 +217,7 @@ def parse_scene(spec):
             if "rgba" in kv:
                 entry.rgba = _floats(text.name, "rgba", kv["rgba"], 4)
             if "collision_surface" in kv:
-                if kv["collision_surface"] not in ("auto", "on", "off"):
+                if kv["collision_surface"] not in COLLISION_SURFACES:
                     raise ValueError(f"{text.name}: collision_surface must be auto, on or off, "
                                      f"got {kv['collision_surface']!r}")
                 entry.collision_surface = kv["collision_surface"]
@@ -500,7 +504,7 @@ class ScenePlugin:
     def colour_by_displacement(self, organ: str, scale: float | None = 0.005) -> None:
         """Colour an organ's render mesh by the magnitude of its displacement, from the colour
         map's bottom at rest to its top at ``scale`` (m) and beyond
-        (:func:`mjbem.plugin.colours.colour_table` draws the matching colour bar); ``None``:
+        (:func:`mjbem.plugin.render.colour_table` draws the matching colour bar); ``None``:
         the organ's own colour again. Takes effect at the next :meth:`update_render_mesh`."""
         h = self.organs[organ]
         if h.colours is None:
@@ -679,7 +683,8 @@ def load_scene(path, *, organs: dict | None = None):
         pos = np.asarray(e.pos, dtype=float)
         coarse = organ.surfaces.coarse
         n = len(coarse.vertices)
-        if _wants_surface(e, touching):
+        surfaced = _wants_surface(e, touching)
+        if surfaced:
             FlexSurface.add_to_spec(spec, f"mjbem_{e.name}_surface",
                                     np.asarray(coarse.vertices) @ R.T + pos,
                                     np.asarray(coarse.faces), rgba=e.rgba)
@@ -718,7 +723,7 @@ def load_scene(path, *, organs: dict | None = None):
             s.dim = 3
             s.needstage = mujoco.mjtStage.mjSTAGE_ACC
             s.datatype = mujoco.mjtDataType.mjDATATYPE_REAL
-        built.append((e, organ, R, pos, names, has_render, n))
+        built.append((e, organ, R, pos, names, has_render, n, surfaced))
 
     if ahead is not None:
         ahead.wait()
@@ -726,7 +731,7 @@ def load_scene(path, *, organs: dict | None = None):
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     handles = []
-    for e, organ, R, pos, names, has_render, n in built:
+    for e, organ, R, pos, names, has_render, n, surfaced in built:
         instruments = []
         for nm in names:
             ie = instrument_entries[nm]
@@ -738,7 +743,7 @@ def load_scene(path, *, organs: dict | None = None):
                                           root=int(spec.body(ie.body).id)))
         coupling = OrganCoupling(organ, model, instruments, pos=pos, rot=R, contact=e.contact)
         flex = None
-        if _wants_surface(e, touching):
+        if surfaced:
             flex = FlexSurface(model, f"mjbem_{e.name}_surface")
             if flex.n != n:
                 raise RuntimeError(f"flex of {e.name} has {flex.n} vertices, expected {n}")
