@@ -49,6 +49,7 @@ def test_row_per_scenario(output, scenario):
     assert contact and int(contact.group(1)) > 0, line
 
 
+@pytest.mark.slow      # the same benchmark run as above (6 s): the full run only
 def test_worst_steps_are_explained(output):
     assert "where the worst steps happened" in output
     worst = [ln for ln in output.splitlines() if re.match(r"\s+\d+ us \(cpu\s+\d+\)\s+step", ln)]
