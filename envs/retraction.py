@@ -205,7 +205,8 @@ class RetractionEnv(OrganEnv):
             free = np.flatnonzero(self._liver_free)
             near = free[np.argsort(np.linalg.norm(v[free] - border, axis=1))[:6]]
             load = np.tile(h.coupling.rot.T @ np.array([0.0, 0.0, 1.0 / 6]), (6, 1))
-            idx, f = h.organ.mask.spread(near, load)
+            mask = h.organ.mask                 # the paper's mask spreads it (contact=mask)
+            idx, f = mask.spread(near, load) if mask is not None else (near, load)
             u = h.organ.compliance.displacement(f, indices=idx) @ h.coupling.rot.T
             region = np.linalg.norm(v - border, axis=1) <= LIFT_RADIUS
             self._shapes[key] = u / float(u[region, 2].mean())

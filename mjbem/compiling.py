@@ -85,8 +85,13 @@ def _signatures() -> list:
         ("mjbem.plugin.solve_kernels", "assemble",                                       # 3.7
          (i8_1, f8_1, i8_1, f8_2, f8_2, i8_1, i8_1, f8_2, f8_2, f8_2, i8_1, b1_1, i8_1,
           fixed_2, i8_2, f8_2, f8_2, f8_1, f8_2)),
+        ("mjbem.plugin.patch_kernels", "pairs",                                          # 2.4
+         (i8_1, f8_2, f8_2, f8_2, i8_2, f8_2, i8_1, i8_1, f8_1, f8, f8, f8, f8, f8)),
+        ("mjbem.plugin.patch_kernels", "radii",                                          # 2.0
+         (f8_1, i8_1, i8_1, f8_1, f8_1, f8_2, i8, f8, f8)),
         ("mjbem.plugin.solve_kernels", "loads",                                          # 1.9
          (i8_1, i8_1, f8_2, i8_1, i8_1, i8_1, f8_1, i8_1, i8_1, i8_1, i8_2, f8_2, i8)),
+        ("mjbem.plugin.patch_kernels", "corrected", (f8_2, f8_2, f8_2, f8_2, i8_1, f8_1)),  # 1.2
         ("mjbem.plugin.solve_kernels", "capacitance",                                    # 1.1
          (unit, i8_1, i8_2, f8_2, i8_1, f8_2, f8, i8_1, i8_1, i8_1)),
         ("mjbem.organ.loads", "targets_kernel",                                          # 0.6

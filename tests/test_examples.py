@@ -76,13 +76,16 @@ def test_teleop_headless(monkeypatch):
     result = module["main"](["--quick"])
     forces = result["forces"]
     assert forces.shape == (120, 3)
-    # The scripted device presses 0.3 mm past the contact point. A punch of contact radius a
-    # has stiffness 2 a E / (1 - nu^2); with a between the 2.5 mm tip and 3 cm (see
-    # test_main_episode) and the task's E in 100-110 kPa, nu in 0.46-0.5, the force fed back
-    # lies between 0.3 mm * 2 * 2.5 mm * 100 kPa = 0.15 N and 0.3 mm * 2 * 3 cm * 110 kPa / 0.75
-    # = 2.6 N: no force, or one from a wrong depth or modulus scale, falls outside.
+    # The scripted device presses the 2.5 mm tip 0.3 mm past the contact point: Hertz's
+    # F = 4/3 E* sqrt(R) d^1.5 with the task's E in 100-110 kPa, nu in 0.46-0.5 is 0.044-0.051 N;
+    # the liver's own compliance in series lowers it (by 9 % on a run), and the servo may lag the
+    # device by a little: between half the smaller and 1.1 times the larger. No force, a force
+    # from a wrong depth, radius (the handle, the pressure mask's 2 cm patch) or modulus scale
+    # falls outside.
+    E_star = np.array([100e3 / (1 - 0.46**2), 110e3 / (1 - 0.5**2)])
+    hertz = 4.0 / 3.0 * E_star * np.sqrt(0.0025) * 0.0003**1.5
     peak = np.linalg.norm(forces, axis=1).max()
-    assert 0.15 < peak < 2.6, peak
+    assert 0.5 * hertz[0] < peak < 1.1 * hertz[1], peak
 
 
 def test_teleop_device_interface():
@@ -151,19 +154,22 @@ def test_main_episode(tmp_path, capsys):
     assert grasper[phases == "lift"].max() > 0.1 and grasper[-1] < 1e-6
     lines = (tmp_path / "trace.csv").read_text().splitlines()
     assert len(lines) == len(phases) + 1 and lines[0].startswith("time_s,probe_fx_N")
-    # The held force is that of a PRESS_DEPTH indentation of the liver (its organ.json: E =
-    # 100 kPa, nu = 0.48): a punch of contact radius a has stiffness 2 a E / (1 - nu^2). The
-    # contact is no narrower than the 2.5 mm probe tip and (the pressure mask spreads the load
-    # over a few mm) no wider than 3 cm, so the stiffness lies between ~650 and ~7800 N/m. A
-    # depth or modulus off by a factor of ten, or a press that stops short, falls outside.
+    # The held force is that of the 2.5 mm probe tip (and the equally wide shaft above it)
+    # pressed PRESS_DEPTH into the liver (its organ.json: E = 100 kPa, nu = 0.48). A rigid
+    # body of radius R touches the tissue over a patch no wider than R, so it is no stiffer
+    # than a flat punch of radius R, F <= 2 R E* d; a sphere on a half-space gives Hertz's
+    # 4/3 E* sqrt(R) d^1.5, and the liver's own compliance in series (the dome is 6 cm thick,
+    # held at its ligaments) takes less than half of that. Between the two: 0.71-1.95 N. The
+    # pressure mask (7.1 N), a depth or a modulus off by a factor of two falls outside.
     import json
 
     from mjbem.models import MODELS_DIR
 
     material = json.loads((MODELS_DIR / "liver" / "organ.json").read_text())["material"]
     e_star = material["young_modulus"] / (1 - material["poisson_ratio"] ** 2)
-    stiffness = hold.mean() / PRESS_DEPTH
-    assert 2 * 0.0025 * e_star < stiffness < 2 * 0.03 * e_star, (stiffness, e_star)
+    R = 0.0025
+    hertz = 4.0 / 3.0 * e_star * np.sqrt(R) * PRESS_DEPTH**1.5
+    assert 0.5 * hertz < hold.mean() < 2.0 * R * e_star * PRESS_DEPTH, (hold.mean(), hertz)
     _check_video(result["video"])
 
 

@@ -279,9 +279,13 @@ def check_smooth(out, name, phases=SMOOTH_PHASES, bounded=None):
             continue
         n, sw, cyc, flips, r, dF = rep[p]
         assert sw <= allowed and cyc <= max(0, allowed - 1), f"{name}, {p}: chatter\n{msg}"
-        # lifting turns the capture's squeeze (the tissue pushing the jaws apart) into a pull:
-        # one smooth crossing, bounded step by step like any other change; more is chatter
-        assert flips <= (1 if p == "lift" else 0), f"{name}, {p}: the force changes sign\n{msg}"
+        # lifting turns the capture's squeeze (the tissue pushing the jaws apart) into a pull;
+        # lowering the opened jaws after the release, the lower jaw leaves the tissue's
+        # underside while the upper one comes down onto its top (measured at 10 ms: each
+        # jaw's force smooth, the net crossing zero in steps of 0.06 of the bound): one
+        # smooth crossing, bounded step by step like any other change; more is chatter
+        assert flips <= (1 if p in ("lift", "lower") else 0), \
+            f"{name}, {p}: the force changes sign\n{msg}"
     for p in (phases if bounded is None else bounded):
         if p in rep:
             assert rep[p][4] <= 1.0, f"{name}, {p}: a one-step change above the bound\n{msg}"

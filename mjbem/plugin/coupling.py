@@ -27,10 +27,11 @@ MuJoCo only the result. One idea per module:
 - :mod:`~mjbem.plugin.compliance` and :mod:`~mjbem.plugin.solver`: displacements are linear in the
   forces through the organ's own operator ``C = B Xi M B^T``, so the touched points solve a small
   complementarity problem ``A z >= rhs, z >= 0`` by an active set;
-- :mod:`~mjbem.plugin.patch` (opt-in, ``contact="patch"``; the default ``"mask"`` is the
-  paper's pressure mask): the unmasked coarse operator plus the half-space correction of each
-  point's real contact patch (Hertz for curved tools, a punch for flat ones), iterated within
-  the step because a curved tool's patch grows with its force (:meth:`OrganCoupling._solve_patch`);
+- :mod:`~mjbem.plugin.patch` (``contact="patch"``, the default; ``"mask"`` is the paper's
+  pressure mask, for reproducing its figures): the unmasked coarse operator plus the half-space
+  correction of each point's real contact patch (Hertz for curved tools, a punch for flat
+  ones), iterated within the step because a curved tool's patch grows with its force
+  (:meth:`OrganCoupling._solve_patch`);
 - :mod:`~mjbem.plugin.grasp`: tissue squeezed by both jaws of a grasper is held in the grasper's
   frame (bilateral rows of the same solve) until the jaws open; the jaws stop where they took it;
 - :mod:`~mjbem.plugin.wrenches`: instruments with degrees of freedom get the force through
@@ -109,30 +110,9 @@ _EMPTY_3 = np.zeros((0, 3))
 CONTACTS = ("mask", "patch")
 
 
-def _secant(force, last):
-    """The geom forces behind the next patch radii (:meth:`OrganCoupling._solve_patch`): per
-    geom a secant step in ``log F`` on the map ``F_used -> F_solved``, whose fixed point is the
-    step's answer. Hertz on a half-space has ``log F' = log F / 3 + c`` (rate 1/3, taken when
-    there is no secant yet); the body's compliance in series lowers the rate (the secant's
-    estimate, clipped to [0, 0.5]). The first step is a plain update (the initial radii come
-    from the depth, not from a force). ``last``: (the logs used for this solve, the previous
-    (used, solved) pair or None), or None. Returns (forces, the new ``last``)."""
-    on = force > 0
-    g = np.log(np.where(on, force, 1.0))
-    if last is None:
-        return force, (g, None)
-    x, prev = last
-    rate = np.full(len(g), 1.0 / 3.0)
-    if prev is not None:
-        px, pg = prev
-        dx = x - px
-        ok = np.abs(dx) > 1e-12
-        rate[ok] = np.clip((g[ok] - pg[ok]) / dx[ok], 0.0, 0.5)
-    x_next = np.where(on, (g - rate * x) / (1.0 - rate), g)
-    return np.where(on, np.exp(x_next), 0.0), (x_next, (x, g))
-
-
-def _check_contact(contact: str, organ) -> str:
+def _check_contact(contact, organ) -> str:
+    if contact is None:
+        return "mask" if organ.mask is not None else "patch"
     if contact not in CONTACTS:
         raise ValueError(f"contact must be one of {CONTACTS}, got {contact!r}")
     if contact == "patch" and organ.mask is not None:
@@ -214,10 +194,12 @@ class OrganCoupling:
         World-from-organ rotation.
     grasp : bool
         Whether graspers grasp (points squeezed by both jaws follow them).
-    contact : {"mask", "patch"}
-        The contact compliance: ``"mask"`` (default) the organ's own operator with the paper's
-        pressure mask; ``"patch"`` the unmasked operator plus the instruments' own contact
-        patches (:mod:`mjbem.plugin.patch`; the organ must have no mask).
+    contact : {"patch", "mask"} or None
+        The contact compliance: ``"patch"`` the unmasked operator plus the instruments' own
+        contact patches (:mod:`mjbem.plugin.patch`; the organ must have no mask), the physical
+        contact; ``"mask"`` the organ's own operator with the paper's pressure mask (for
+        reproducing the paper). None (default): ``"mask"`` for an organ built with a mask,
+        else ``"patch"``.
 
     Attributes
     ----------
@@ -248,7 +230,7 @@ class OrganCoupling:
     """
 
     def __init__(self, organ: CoupledOrgan, model, instruments, *, pos=(0.0, 0.0, 0.0), rot=None,
-                 grasp: bool = True, contact: str = "mask"):
+                 grasp: bool = True, contact: str | None = None):
         self.organ = organ
         self.instruments = list(instruments)
         self.pos = np.asarray(pos, dtype=float).reshape(3)
@@ -296,6 +278,10 @@ class OrganCoupling:
         # contact="patch": each geom's patch law (mjbem.plugin.patch.tool_radii)
         self._geom_patch = (patch.tool_radii(model.geom_type[self._geoms], model.geom_size[self._geoms])
                             if self.contact == "patch" else None)
+        # ... and its patch: the curved geoms of one body share one (a probe's tip and the
+        # shaft above it press one connected patch), flat ones have force-free radii
+        self._patch_group = (np.unique(2 * self._geom_body + self._geom_patch[0], return_inverse=True)[1]
+                             .astype(np.int64) if self.contact == "patch" else None)
 
         edge_max = float(np.max(np.linalg.norm(cv[cf] - cv[np.roll(cf, 1, axis=1)], axis=2)))
         self.detector = ContactDetector(
@@ -329,6 +315,7 @@ class OrganCoupling:
         self._A_key = None                                  # (points, e) behind the cached A
         self._A = None
         self._patch_radius = np.zeros(len(self.points))     # contact="patch": a per point, m
+        self._patch_points = _EMPTY_INT                     # ... those with one
         self._patch_pairs = None                            # ... and its pairs behind the cached A
         self._grasp_masks = None                            # (gp, ginstr, geom mask, point mask)
         self.stats = {"candidates": 0, "active": 0, "grasped": 0, "iterations": 0,
@@ -522,7 +509,7 @@ class OrganCoupling:
                 K = Kd
             ac = active[: len(cand)]
             # directions stay fixed while a point is in contact
-            self.detector.keep_in_contact(cand[ac], cgeom[ac], mdir[ac])
+            self.detector.keep_in_contact(cand[ac], cgeom[ac], mdir[ac], cand)
             f_pts, f_org, f_owner, nodes, nodal, instrument = solve_kernels.loads(
                 cand, cgeom, mdir, gp, gbody, ginstr, z, self._geom_body, self._geom_instrument,
                 owners, self._target_corners if not self._refined else pts.corners, pts.weights,
@@ -654,43 +641,53 @@ class OrganCoupling:
         """``contact="patch"``: the contact solve on the coarse operator plus the sub-element
         correction of the instruments' patches (:mod:`mjbem.plugin.patch`), iterated within
         the step because a curved tool's patch grows with its force: solve, update the
-        patch radius of each geom's points from the geom's force, re-solve, until the forces change by less than
+        patch radius of each geom's points from its patch's force (the body's curved geoms
+        together), re-solve, until the forces change by less than
         :data:`~mjbem.plugin.patch.FORCE_RTOL` (at most
         :data:`~mjbem.plugin.patch.MAX_ITERATIONS`). Grasped (bilateral) rows keep the
         coarse operator. Returns what :func:`solve_contacts` returns (iterations summed)."""
         A0 = self._constraint_matrix(point, e)
         nc = len(cgeom)
+        if nc == 0:                          # only grasped rows: the coarse operator
+            self.stats["patch_iterations"] = 0
+            self._forget_patches()
+            return solve_contacts(A0, rhs, uni, G, warm=warm)
         pts = point[:nc]
         if (not self.stats["matrix_reused"] or self._patch_pairs is None
                 or self._patch_pairs.r.shape[0] != nc):
             self._patch_pairs = self._patch.prepare(pts, e[:nc])
         kind, tool = self._geom_patch[0][cgeom], self._geom_patch[1][cgeom]
+        group = self._patch_group[cgeom]
         a = self._patch_radius[pts]
         new = ~(a > 0)
-        a = np.where(new, self._patch.initial_radius(kind, tool, rhs[:nc]), a)
-        a = np.maximum(a, self._patch.min_radius)
-        iters, last = 0, None
+        if new.any():                        # points entering contact: from their depths
+            pressed = np.bincount(group, rhs[:nc] > 0, minlength=len(self._geoms))
+            a = np.where(new, self._patch.initial_radius(kind, tool, rhs[:nc], pressed[group]), a)
+            a = np.maximum(a, self._patch.min_radius)
+        history = np.zeros((3, len(self._geoms)))
+        iters = 0
         for k in range(patch.MAX_ITERATIONS):
-            A = A0.copy()
-            A[:nc, :nc] += self._patch.matrix(pts, e[:nc], kind, a, self._patch_pairs)
+            A = self._patch.corrected(A0, kind, a, self._patch_pairs)
             z, K, it, active = solve_contacts(A, rhs, uni, G, warm=warm)
             iters += it
             warm = active
+            # the patches' radii from their forces (a curved tool's patch: one Hertz patch,
+            # the whole force of the body's curved geoms) and contact counts (a flat one's);
             # a ~ F^(1/3): a relative change of FORCE_RTOL / 3 in a is FORCE_RTOL in F
-            # a curved tool's patch is one Hertz patch: its radius from the geom's whole force
-            geom_force = np.bincount(cgeom, np.maximum(z[:nc], 0.0), minlength=cgeom.max() + 1)
-            geom_force, last = _secant(geom_force, last)
-            a_new = self._patch.radius(pts, kind, tool, geom_force[cgeom])
-            on = z[:nc] > 0
-            done = not on.any() or np.max(np.abs(a_new[on] - a[on]) / a[on]) <= patch.FORCE_RTOL / 3
-            a = a_new
-            if done:
+            a, change = self._patch.next_radii(z[:nc], group, kind, tool, a, history, k)
+            if change <= patch.FORCE_RTOL / 3:
                 break
         self.stats["patch_iterations"] = k + 1
-        self._patch_radius[:] = 0.0
-        on = z[:nc] > 0
-        self._patch_radius[pts[on]] = a[on]
+        self._forget_patches()
+        on = pts[z[:nc] > 0]
+        self._patch_radius[on] = a[z[:nc] > 0]
+        self._patch_points = on
         return z, K, iters, active
+
+    def _forget_patches(self) -> None:
+        """No point has a patch radius (the last step's are reset)."""
+        self._patch_radius[self._patch_points] = 0.0
+        self._patch_points = _EMPTY_INT
 
     def _external_displacement(self, ids) -> np.ndarray:
         """Displacement (m, organ frame) of contact points ``ids`` due to the external loads:

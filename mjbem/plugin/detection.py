@@ -29,7 +29,7 @@ import numpy as np
 from mjbem.plugin import kernels
 from mjbem.plugin.geometry import half_extents
 
-__all__ = ["CONTACT_MARGIN", "CLEAR_MARGIN", "ONSET_TOLERANCE", "MAX_INDENTATION", "Contacts",
+__all__ = ["ToolShapes", "CONTACT_MARGIN", "CLEAR_MARGIN", "ONSET_TOLERANCE", "MAX_INDENTATION", "Contacts",
            "RestGrid", "ContactDetector"]
 
 #: Points within this distance (m) of an instrument geom's bounding sphere are candidates, and a
@@ -73,6 +73,46 @@ class Contacts(NamedTuple):
 
     def select(self, keep) -> "Contacts":
         return Contacts(*(a[keep] for a in self))
+
+
+@dataclasses.dataclass(frozen=True)
+class ToolShapes:
+    """The geoms that press the organ at one step (organ frame): their types, sizes, bounding
+    radii (m), poses, and the way each pushes the tissue (minus the mean direction of its points
+    in contact)."""
+
+    kinds: np.ndarray
+    sizes: np.ndarray
+    bounds: np.ndarray
+    pos: np.ndarray
+    mat: np.ndarray
+    push: np.ndarray
+
+    def push_out(self, vertices) -> np.ndarray:
+        """``vertices (n, 3)`` (organ frame, m: the render mesh) with those inside a geom moved
+        out of it along its push to its surface: the tissue under a tool takes the tool's shape,
+        which the particles (a few millimetres apart) and the kernel interpolation between them
+        cannot draw. A vertex just inside moves a little, one deep inside to the tool's surface,
+        so the surface stays continuous at the patch's rim. A copy when any moved, else
+        ``vertices`` itself."""
+        out = vertices
+        for g in range(len(self.kinds)):
+            e = self.push[g]
+            if not e.any():
+                continue
+            near = np.flatnonzero(np.linalg.norm(out - self.pos[g], axis=1) <= self.bounds[g])
+            if not near.size:
+                continue
+            push = np.tile(e, (len(near), 1))
+            lo, hi = np.empty(len(near)), np.empty(len(near))
+            kernels.interval(int(self.kinds[g]), self.sizes[g], self.pos[g], self.mat[g],
+                             np.ascontiguousarray(out[near]), push, lo, hi)
+            inside = (lo <= 0.0) & (hi > 0.0)
+            if inside.any():
+                if out is vertices:
+                    out = np.array(vertices, dtype=float)
+                out[near[inside]] += hi[inside, None] * push[inside]
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,6 +228,8 @@ class ContactDetector:
         self.deepest = 0.0          # deepest indentation asked beyond MAX_INDENTATION (0: none)
         self.held_contacts = 0
         self.in_contact = _EMPTY_INT
+        self._frozen = _EMPTY_INT           # points with a frozen direction (in contact or near)
+        self._mark = np.zeros(self._npts, bool)
         self.directions = np.zeros((self._npts, 3))
         self.direction_geom = np.full(self._npts, -1, np.int64)
 
@@ -217,10 +259,40 @@ class ContactDetector:
         self.held_contacts = int(held)
         return Contacts(cand, req, cgeom, un, m)
 
-    def keep_in_contact(self, points, geoms, directions) -> None:
-        """The points in contact after this step's solve keep their directions (frozen while they
-        stay in contact); the others let go of theirs."""
-        self.direction_geom[self.in_contact] = -1
+    def tool_shapes(self) -> "ToolShapes":
+        """The geoms pressing the organ this step, for the render mesh (:class:`ToolShapes`, a
+        copy: a renderer on another thread may use it while the next steps run)."""
+        pts = self.in_contact
+        geoms, kinds, sizes, halves, _ = self._geom_table
+        gpos, gmat = self._last_pose              # this step's poses (detect swapped them)
+        pressing = np.unique(self.direction_geom[pts]) if pts.size else _EMPTY_INT
+        push = np.zeros((len(pressing), 3))
+        for k, g in enumerate(pressing):
+            m = self.directions[pts[self.direction_geom[pts] == g]].sum(axis=0)
+            norm = np.linalg.norm(m)
+            push[k] = -m / norm if norm > 0.0 else 0.0
+        return ToolShapes(kinds[pressing], sizes[pressing], np.linalg.norm(halves[pressing], axis=1),
+                          gpos[pressing].copy(), gmat[pressing].copy(), push)
+
+    def keep_in_contact(self, points, geoms, directions, candidates=_EMPTY_INT) -> None:
+        """The points in contact after this step's solve keep their directions (frozen from
+        their first contact); so do points that were frozen and let go of the organ but are
+        still ``candidates`` of this step (near the geom: a point on the rim of a press that
+        drops out for a step and comes back meets the tool along the line it left on, not
+        along a new one that asks for a different depth: a one-step jump of the force); the
+        others let go of theirs."""
+        old = self._frozen
+        near = _EMPTY_INT
+        if old.size and candidates.size:
+            mark = self._mark                     # candidates, less the points in contact
+            mark[candidates] = True
+            mark[points] = False
+            near = old[mark[old]]
+            mark[candidates] = False
+        kept_geom = self.direction_geom[near]
+        self.direction_geom[old] = -1
+        self.direction_geom[near] = kept_geom
         self.in_contact = points
         self.direction_geom[points] = geoms
         self.directions[points] = directions
+        self._frozen = np.concatenate((points, near)) if near.size else points

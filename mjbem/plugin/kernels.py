@@ -394,6 +394,7 @@ def detect(geom_table, poses, frame, history, targets, grid, points, state, surf
                 pbuf[npt] = j
                 npt += 1
         first_contact = not touching[k]
+        flat = kind == 5 or kind == 6         # cylinder, box
         c0 = count
         any_pen = False
         any_was = False
@@ -442,6 +443,14 @@ def detect(geom_table, poses, frame, history, targets, grid, points, state, surf
                     d0, d1, d2_ = normal1(kind, size, pos, R, t0, t1, t2)
                 if d0 == d0:
                     m0, m1, m2 = -d0, -d1, -d2_
+                elif not first_contact and flat:
+                    # its target inside a flat geom (cylinder, box) at both poses, yet not in
+                    # contact: the geom met it from a side the filter below drops (a thin jaw
+                    # pressing the tissue edge-on); along the rest normal its line asked for
+                    # 4.5 mm through the jaw, 1 N in one step. It stays out, as it was. (A
+                    # curved tool's rim points, pulled inside by the dent beside them, take
+                    # the rest normal: a 3 mm press lost four fifths of its force without it)
+                    continue
                 else:
                     m0, m1, m2 = normals[j, 0], normals[j, 1], normals[j, 2]
                 if not first_contact:
@@ -453,6 +462,15 @@ def detect(geom_table, poses, frame, history, targets, grid, points, state, surf
                 continue
             un = (t0 - rest[j, 0]) * m0 + (t1 - rest[j, 1]) * m1 + (t2 - rest[j, 2]) * m2
             if not (lo - un < margin or was):
+                continue
+            # a new point of a touching flat geom already beyond the geom's far side along its
+            # line (the geom lies behind it: its direction fell back to the rest normal with
+            # the target inside a thin jaw, and the line asked for a push of 4.5 mm back
+            # through the jaw, 1.2 N in one step): not a contact from this side. A kept point
+            # stays (no tunnelling); a geom's first contact keeps them all for the onset test;
+            # curved geoms keep them (a probe teleported 10 cm into the liver is flagged as
+            # overdriven through such points of its shaft, instead of sitting inside silently)
+            if not was and not first_contact and flat and un > hi:
                 continue
             if held[j]:
                 if lo < un:

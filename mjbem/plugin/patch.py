@@ -1,5 +1,5 @@
 """The sub-element contact correction: the compliance between contact points at the scale of the
-instrument's real contact patch (``contact="patch"``, opt-in; issue 11).
+instrument's real contact patch (``contact="patch"``, the scenes' default; issue 11).
 
 Why
 ---
@@ -46,7 +46,11 @@ directions) becomes the **unmasked coarse operator plus a local correction**::
 Patch radius
 ------------
 - curved tools: Hertz, ``a_j = (3 F_g R_g / (4 E*))^(1/3)`` with ``F_g`` the force of the
-  whole geom ``g`` that touches point ``j`` (the sum over its points) and ``R_g`` its radius
+  patch of the geom ``g`` that touches point ``j`` (the sum over its points and those of the
+  other curved geoms of its body: a probe's spherical tip and the capsule shaft above it,
+  once pressed deeper than the tip's radius, press one connected patch; a patch of its own
+  on the shaft's few points made the force jump by half when the shaft first touched) and
+  ``R_g`` its radius
   (sphere: ``size[0]``; capsule: its radius, treated as a sphere of that radius also when it
   lies along its side, where the true contact is a line; ellipsoid: the mean of its
   semi-axes). The organ's own curvature is neglected (``1/R_eff = 1/R``). Because ``a``
@@ -61,18 +65,24 @@ Patch radius
   on the block whenever a patch covered several points, and a 7 % spread over resolutions,
   against under 2.5 % and 0.5 % with the geom's force. (A geom touching the organ in two
   separate places shares one radius: not yet split into connected patches.)
-- flat tools (box, cylinder): Boussinesq's rigid punch with the radius of the point's own
-  tile (``sqrt(face area / (3 pi))``: about three contact points per coarse face), capped by
-  the geom's footprint (cylinder: its radius; box: the equal-area disc of its smallest face),
-  force-independent: a face wider than a tile is left to the points it covers, each a small
-  punch; a jaw narrower than a tile is one punch of its own size.
+- flat tools (box, cylinder): Boussinesq's rigid punch with the geom's footprint (cylinder:
+  its radius; box: the equal-area disc of its smallest face) split evenly between the points
+  it presses: radius ``a_f / sqrt(N)`` for ``N`` of its points in contact, force-independent.
+  A jaw narrower than a coarse face presses one point, one punch of its own size; a wide punch
+  is tiled by small ones, all pushed to the same depth, whose mutual (point-load) terms put the
+  force on the outer ones as the rigid punch's edge does. On the block below with a 2 mm and a
+  5 mm punch at 600 / 1200 / 2400 vertices: 0.99 / 0.93 / 1.03 and 1.15 / 1.02 / 1.01 of
+  Boussinesq's force with the layer correction. (Each point's own tile, ``sqrt(face area /
+  (3 pi))``, made a covered footprint's area depend on the mesh: 0.99 / 0.96 / 0.77 and
+  1.27 / 0.91 / 1.03.)
 
 Patch radii are floored at :data:`MIN_RADIUS_FRACTION` of the coarse edge length (a point with
 zero force would otherwise have infinite compliance).
 
-Cost: ``H`` depends only on the mesh; it is evaluated lazily per (vertex, vertex) pair and
-memoized (:class:`PatchCorrection`), so a contact pays for its table once; ``dA`` itself is a
-few small NumPy arrays per iteration.
+Cost: ``H`` depends only on the mesh: its table (every loadable vertex against the vertices
+within :attr:`PatchCorrection.reach`, about 1 ms a vertex) is computed once per mesh and kept in
+the on-disk operator cache (:func:`cached_hat_table`); a step reads it in compiled kernels
+(:mod:`mjbem.plugin.patch_kernels`) that walk only the pairs within the cutoff.
 """
 
 from __future__ import annotations
@@ -80,9 +90,10 @@ from __future__ import annotations
 import numpy as np
 
 from mjbem.bem import halfspace as hs
+from mjbem.plugin import patch_kernels
 from mjbem.constants import TINY
 
-__all__ = ["PatchCorrection", "hat_row", "CUTOFF", "TAPER_START", "MAX_ITERATIONS", "FORCE_RTOL",
+__all__ = ["PatchCorrection", "hat_row", "hat_table", "cached_hat_table", "CUTOFF", "TAPER_START", "MAX_ITERATIONS", "FORCE_RTOL",
            "MIN_RADIUS_FRACTION", "CURVED", "FLAT", "tool_radii"]
 
 #: The correction is exactly zero beyond this many coarse edge lengths.
@@ -149,13 +160,16 @@ class PatchCorrection:
         The points' barycentric weights with held corners zeroed (as the coarse operator uses
         them; :class:`~mjbem.plugin.compliance.MaskedCompliance`).
     young_modulus, poisson_ratio : float
+    cache : bool
+        Keep the hat table (:func:`hat_table`) in the on-disk operator cache
+        (:mod:`mjbem.bem.cache`).
     """
 
-    def __init__(self, vertices, faces, points, weights, young_modulus, poisson_ratio):
+    def __init__(self, vertices, faces, points, weights, young_modulus, poisson_ratio, cache=True):
         self.vertices = np.ascontiguousarray(vertices, dtype=float)
         self.faces = np.ascontiguousarray(faces, dtype=np.int64)
         self.points = points
-        self.weights = np.asarray(weights, dtype=float)
+        self.weights = np.ascontiguousarray(weights, dtype=float)
         nu = float(poisson_ratio)
         self.poisson_ratio = nu
         self.young_modulus = float(young_modulus)
@@ -165,121 +179,60 @@ class PatchCorrection:
         edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2)
         #: mean coarse edge length (m): the scale of the cutoff
         self.edge = float(edges.mean())
-        tri = v[f]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        face_of = self._point_faces()
-        #: (p,) the radius of each point's tile (m): about three points per coarse face
-        self.tile = np.sqrt(area[face_of] / (3.0 * np.pi))
         self.min_radius = MIN_RADIUS_FRACTION * self.edge
-        self._hat = {}                      # k -> (m sorted, H(k, x_m)), memoized per vertex
-        #: (m) how far from a vertex its row of ``H`` is computed: the pairs' cutoff plus the
-        #: two points' faces
+        #: (m) how far from a vertex its row of ``H`` reaches: the pairs' cutoff plus the two
+        #: points' faces
         self.reach = (CUTOFF + 2.5) * self.edge
-        self._tree = None
-        self._stars = None
-        #: rows of ``H`` computed so far
-        self.hat_evaluations = 0
-
-    def _point_faces(self):
-        """The coarse face of each contact point (its corners, as a sorted triple)."""
-        key = {tuple(sorted(t)): i for i, t in enumerate(self.faces.tolist())}
-        corners = np.sort(np.asarray(self.points.corners), axis=1).tolist()
-        return np.asarray([key.get(tuple(c), 0) for c in corners], dtype=np.int64)
+        self._corners = np.ascontiguousarray(points.corners, dtype=np.int64)
+        self._rest = np.ascontiguousarray(points.rest, dtype=float)
+        self._normals = np.ascontiguousarray(points.normals, dtype=float)
+        loaded = np.unique(self._corners[self.weights > 0])
+        #: the hat table ``H(k, x_m)`` (CSR rows ``k``: ``indptr, indices, values``) of every
+        #: vertex a contact point can load (:func:`hat_table`), computed once per mesh
+        self.table = cached_hat_table(self.vertices, self.faces, loaded, self.reach, cache)
 
     # ------------------------------------------------------------------------------------------
 
     def hat(self, k: int, m: int) -> float:
         """``H(k, x_m)``: ``E* u_z / F`` (1/m) at vertex ``m`` of the hat traction of a unit
-        nodal force at vertex ``k``, on a half-space; vertex ``k``'s row (every vertex within
-        :attr:`reach`) is computed at its first use (:func:`hat_row`) and memoized."""
-        idx, vals = self._row(k)
-        at = int(np.searchsorted(idx, m))
-        if at < len(idx) and idx[at] == m:
-            return float(vals[at])
-        # beyond the reach: the correction is zero there anyway
-        return float(hs.hat_normal(self.vertices, self.faces, k, self.vertices[m]))
+        nodal force at vertex ``k``, on a half-space (the table's value; 0 beyond
+        :attr:`reach` or for a vertex no contact point loads)."""
+        return float(patch_kernels.hat_at(*self.table, int(k), int(m)))
 
-    def precompute(self, vertices=None) -> None:
-        """Compute the rows of ``H`` of ``vertices`` (default: all free ones) now, instead of at
-        their first contact (about 1 ms a vertex)."""
-        if vertices is None:
-            vertices = np.unique(np.asarray(self.points.corners)[(self.weights > 0)])
-        for k in np.asarray(vertices, dtype=np.int64):
-            if int(k) not in self._hat:
-                self._row(int(k))
-
-    def _row(self, k: int):
-        """Vertex ``k``'s row of ``H``: (sorted vertex indices within :attr:`reach`, values)."""
-        row = self._hat.get(k)
-        if row is not None:
-            return row
-        if self._tree is None:
-            from scipy.spatial import cKDTree
-
-            self._tree = cKDTree(self.vertices)
-            self._stars = _stars(self.faces, len(self.vertices))
-        near = np.sort(np.asarray(self._tree.query_ball_point(self.vertices[k], self.reach),
-                                  dtype=np.int64))
-        row = (near, hat_row(self.vertices, self.faces, self._stars[k], k, self.vertices[near]))
-        self._hat[k] = row
-        self.hat_evaluations += 1
-        return row
-
-    def initial_radius(self, kind, tool, depth):
+    def initial_radius(self, kind, tool, depth, sharing=None):
         """Patch radii for points entering contact: ``sqrt(R d)`` (curved), the punch's
-        (flat)."""
+        (flat, its footprint split between ``sharing`` points as in :meth:`radius`)."""
         kind, tool, depth = np.asarray(kind), np.asarray(tool, float), np.asarray(depth, float)
-        return np.where(kind == CURVED, np.sqrt(tool * np.maximum(depth, 0.0)), tool)
+        share = 1.0 if sharing is None else np.sqrt(np.maximum(np.asarray(sharing, float), 1.0))
+        return np.where(kind == CURVED, np.sqrt(tool * np.maximum(depth, 0.0)), tool / share)
 
-    def radius(self, points, kind, tool, force):
-        """Patch radii (m) of ``points`` for their forces ``force`` (N, along the constraint):
-        Hertz's ``(3 F R / (4 E*))^(1/3)`` (curved), the punch's ``min(footprint, tile)``
-        (flat); floored at :attr:`min_radius`."""
-        points = np.asarray(points, dtype=np.int64)
-        kind = np.asarray(kind)
-        tool = np.asarray(tool, dtype=float)
-        f = np.maximum(np.asarray(force, dtype=float), 0.0)
-        hertz = np.cbrt(3.0 * f * tool / (4.0 * self.e_star))
-        a = np.where(kind == CURVED, hertz, np.minimum(tool, self.tile[points]))
-        return np.maximum(a, self.min_radius)
+    def next_radii(self, z, group, kind, tool, radius, history, iteration):
+        """The patch radii (m) for the next solve of a step's fixed point from this solve's
+        contact forces ``z`` (N): Hertz's ``(3 F R / (4 E*))^(1/3)`` of its patch's force
+        (curved), the footprint's radius over ``sqrt(N)`` for ``N`` of its patch's points in
+        contact (flat: the footprint's area split evenly between them), floored at
+        :attr:`min_radius`; and the largest relative change against ``radius``
+        (:func:`mjbem.plugin.patch_kernels.radii`, which keeps the secant's ``history``)."""
+        return patch_kernels.radii(z, group, kind, tool, radius, history, int(iteration),
+                                   self.e_star, self.min_radius)
 
     def prepare(self, points, directions) -> "_Pairs":
         """What ``dA`` needs of a constraint set besides the patch radii: the points' distances,
         the coarse near field (the hat fields of ``j``'s corners at ``i``'s corners), the
-        directions' factor and the taper (reused while the set is unchanged)."""
-        points = np.asarray(points, dtype=np.int64)
-        c = len(points)
-        e = np.asarray(directions, dtype=float).reshape(c, 3)
-        x = self.points.rest[points]
-        r = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
-        near = r < CUTOFF * self.edge
-        corners = np.asarray(self.points.corners)[points]
-        w = self.weights[points]
-        # vertex level: W (c, v) onto the touched corners, Hv[m, k] = H(k, x_m) for corners
-        # within reach of each other (the pairs' cutoff plus the two faces)
-        verts, slot = np.unique(corners, return_inverse=True)
-        slot = slot.reshape(c, 3)
-        W = np.zeros((c, len(verts)))
-        np.add.at(W, (np.repeat(np.arange(c), 3), slot.ravel()), w.ravel())
-        xv = self.vertices[verts]
-        reach = np.linalg.norm(xv[:, None, :] - xv[None, :, :], axis=2) < (CUTOFF + 2.5) * self.edge
-        used = W.any(axis=0)
-        Hv = np.zeros((len(verts), len(verts)))
-        for col in np.flatnonzero(used):
-            idx, vals = self._row(int(verts[col]))
-            at = np.minimum(np.searchsorted(idx, verts), len(idx) - 1)
-            hit = (idx[at] == verts) & reach[:, col] & used
-            Hv[hit, col] = vals[at[hit]]
-        coarse = W @ Hv @ W.T
-        held = ~(w > 0).any(axis=1)
-        t = (r / self.edge - TAPER_START) / (CUTOFF - TAPER_START)
-        taper = np.where(near, 0.5 * (1.0 + np.cos(np.pi * np.clip(t, 0.0, 1.0))), 0.0)
-        taper[held, :] = 0.0
-        taper[:, held] = 0.0
-        cn = np.einsum("ij,ij->i", e, self.points.normals[points])
-        nn = np.outer(cn, cn)
-        factor = (nn + self.tangential * (e @ e.T - nn)) * taper / self.e_star
+        directions' factor and the taper (:func:`mjbem.plugin.patch_kernels.pairs`; reused
+        while the set is unchanged)."""
+        points = np.ascontiguousarray(points, dtype=np.int64)
+        e = np.ascontiguousarray(directions, dtype=float).reshape(len(points), 3)
+        r, factor, coarse = patch_kernels.pairs(
+            points, e, self._rest, self._normals, self._corners, self.weights, *self.table,
+            self.edge, CUTOFF, TAPER_START, self.tangential, self.e_star)
         return _Pairs(r, factor, coarse)
+
+    def corrected(self, A0, kind, radius, pairs) -> np.ndarray:
+        """``A0 + dA``: the capacitance matrix ``A0`` (its leading ``c x c`` block the contact
+        constraints of ``pairs``) with the correction for patch kinds ``kind (c,)`` and radii
+        ``radius (c,)`` (m) added (:func:`mjbem.plugin.patch_kernels.corrected`)."""
+        return patch_kernels.corrected(A0, pairs.r, pairs.factor, pairs.coarse, kind, radius)
 
     def matrix(self, points, directions, kind, radius, pairs=None):
         """``dA (c, c)`` (m/N) between constraints on ``points`` along ``directions`` with
@@ -287,29 +240,64 @@ class PatchCorrection:
         :data:`FLAT`: punch). Column ``j`` is the correction to the displacements per unit
         force at constraint ``j``. ``pairs``: :meth:`prepare`'s answer for these points and
         directions (computed when not given)."""
-        if len(points) == 0:
+        c = len(points)
+        if c == 0:
             return np.zeros((0, 0))
         if pairs is None:
             pairs = self.prepare(points, directions)
-        kind = np.asarray(kind)
-        radius = np.asarray(radius, dtype=float)
-        curved = kind == CURVED
-        patch = _hertz(pairs.r, radius)
-        if not curved.all():
-            a = np.broadcast_to(radius[None, :], pairs.r.shape)
-            patch = np.where(curved[None, :], patch, hs.punch_normal(pairs.r, a))
-        return pairs.factor * (patch - pairs.coarse)
+        return self.corrected(np.zeros((c, c)), kind, radius, pairs)
 
 
-def _hertz(r, a):
-    """:func:`mjbem.bem.halfspace.hertz_normal` for distances ``r (c, c)`` and column radii
-    ``a (c,)`` (> 0), unchecked: the per-iteration path."""
-    a = a[None, :]
-    q = np.minimum(r / a, 1.0)                       # r <= a: inside
-    inside = 3.0 * (2.0 - q * q) / (8.0 * a)
-    s = np.maximum(r / a, 1.0)                       # r >= a: outside, s = r / a
-    outside = 3.0 / (4.0 * np.pi * a) * ((2.0 - s * s) * np.arcsin(1.0 / s) + np.sqrt(s * s - 1.0))
-    return np.where(r <= a, inside, outside)
+def hat_table(vertices, faces, loaded, reach):
+    """``H(k, x_m)`` (:func:`mjbem.bem.halfspace.hat_normal`, 1/m) for every vertex ``k`` of
+    ``loaded`` and every vertex ``m`` within ``reach`` (m) of it, as CSR rows over all
+    vertices (the rows of vertices not in ``loaded`` empty; each row's columns sorted).
+    About 1 ms per loaded vertex (:func:`hat_row`).
+
+    Returns
+    -------
+    indptr : (n + 1,) int64
+    indices : (nnz,) int64
+    values : (nnz,) float
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.ascontiguousarray(vertices, dtype=float)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    n = len(v)
+    stars = _stars(f, n)
+    tree = cKDTree(v)
+    rows = [np.zeros(0, np.int64)] * n
+    vals = [np.zeros(0)] * n
+    for k in np.asarray(loaded, dtype=np.int64):
+        near = np.sort(np.asarray(tree.query_ball_point(v[k], reach), dtype=np.int64))
+        rows[k] = near
+        vals[k] = hat_row(v, f, stars[k], int(k), v[near])
+    indptr = np.zeros(n + 1, np.int64)
+    indptr[1:] = np.cumsum([len(r) for r in rows])
+    return indptr, np.concatenate(rows), np.concatenate(vals)
+
+
+#: Version of :func:`hat_table`'s method, part of its cache key.
+HAT_TABLE_VERSION = 1
+
+
+def cached_hat_table(vertices, faces, loaded, reach, cache=True):
+    """:func:`hat_table` from the on-disk cache (:mod:`mjbem.bem.cache`), or computed and
+    stored (``cache`` False: computed)."""
+    if not cache:
+        return hat_table(vertices, faces, loaded, reach)
+    from mjbem.bem import cache as disk
+
+    key = disk.cache_key("hat table", HAT_TABLE_VERSION, vertices, faces,
+                         np.asarray(loaded, dtype=np.int64), float(reach))
+    names = ("indptr", "indices", "values")
+    hit = disk.load(key)
+    if hit is not None and all(k in hit[0] for k in names):
+        return tuple(np.ascontiguousarray(hit[0][k]) for k in names)
+    table = hat_table(vertices, faces, loaded, reach)
+    disk.store(key, dict(zip(names, table)), {"kind": "hat table", "vertices": len(vertices)})
+    return table
 
 
 def _stars(faces, n):

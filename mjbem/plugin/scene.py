@@ -31,12 +31,14 @@ Organ keys (all but ``model`` optional):
     Names of ``mjbem:instrument:`` entries that touch this organ (default: all of them).
 ``young_modulus``, ``poisson_ratio``, ``density``, ``stiffness``, ``damping``
     Material overrides (SI; see :class:`mjbem.organ.material.Material`); default: the model's preset.
-``mask_scale``
-    The pressure mask's scale (default :data:`mjbem.constants.DEFAULT_MASK_SCALE`, 0.02).
 ``contact``
-    ``mask`` (default: the paper's pressure mask sets the loaded area) or ``patch`` (opt-in:
-    the unmasked operator plus the instrument's own contact patch, :mod:`mjbem.plugin.patch`;
-    the organ is built without the mask, and ``mask_scale`` may not be given with it).
+    ``patch`` (default: the physical contact, the unmasked operator plus each instrument's own
+    contact patch, :mod:`mjbem.plugin.patch`) or ``mask`` (the paper's pressure mask sets the
+    loaded area, whatever the tool: for reproducing the paper's figures).
+``mask_scale``
+    The pressure mask's scale; giving it chooses ``contact=mask`` (default with
+    ``contact=mask``: :data:`mjbem.constants.DEFAULT_MASK_SCALE`, 0.02; ``contact=patch``
+    takes none).
 ``coarse_vertices``, ``particle_density``
     Resolution of the physics mesh and particles (default: the model's stored mesh, 1).
 ``rgba``
@@ -114,8 +116,8 @@ class OrganEntry:
     quat: tuple = (1.0, 0.0, 0.0, 0.0)
     instruments: tuple | None = None
     material: dict = dataclasses.field(default_factory=dict)
-    mask_scale: float | None = DEFAULT_MASK_SCALE
-    contact: str = "mask"
+    mask_scale: float | None = None          # None: no mask (contact=patch)
+    contact: str | None = None               # None: patch, or mask when mask_scale is given
     coarse_vertices: int | None = None
     particle_density: float = 1.0
     rgba: tuple = _DEFAULT_RGBA
@@ -208,8 +210,10 @@ def parse_scene(spec):
                     raise ValueError(f"{text.name}: contact=patch replaces the pressure mask; "
                                      "drop mask_scale")
                 entry.contact = kv["contact"]
-                if entry.contact == "patch":
-                    entry.mask_scale = None
+            if entry.mask_scale is not None:
+                entry.contact = "mask"
+            elif entry.contact == "mask":
+                entry.mask_scale = DEFAULT_MASK_SCALE
             if "coarse_vertices" in kv:
                 entry.coarse_vertices = int(kv["coarse_vertices"])
             if "particle_density" in kv:
@@ -514,16 +518,19 @@ class ScenePlugin:
         h.uploaded.clear()
         h.uploaded_by_id.clear()
 
-    def _render_mesh(self, h, particle_positions=None):
-        """Render vertices and normals (or None) of organ ``h`` for particle positions (default:
-        now), in the mesh geom's frame (the compiler may have re-centred the mesh)."""
+    def _render_mesh(self, h, particle_positions=None, shapes=None):
+        """Render vertices and normals (or None) of organ ``h`` for particle positions and the
+        tools pressing it (:class:`~mjbem.plugin.detection.ToolShapes`; default: now), in the
+        mesh geom's frame (the compiler may have re-centred the mesh)."""
         if h.render_transform is None:
             # organ frame -> geom frame: world = x rot^T + pos; local = (world - gpos) Rg
             Rg = self.data.geom_xmat[h.geom_id].reshape(3, 3)
             c = h.coupling
             h.render_transform = (c.rot.T @ Rg, (c.pos - self.data.geom_xpos[h.geom_id]) @ Rg)
         M, t = h.render_transform
-        local = h.organ.render_vertices(particle_positions) @ M + t
+        # the tissue under the tools takes their shape
+        shapes = h.coupling.detector.tool_shapes() if shapes is None else shapes
+        local = shapes.push_out(h.organ.render_vertices(particle_positions)) @ M + t
         return local, vertex_normals(self.model, h.mesh_id, local, h)
 
     def _commit_render_mesh(self, h, local, normals) -> None:
@@ -550,13 +557,14 @@ class ScenePlugin:
         for h in self.organs.values():
             if h.mesh_id < 0 or versions.get(h.name) == h.version:
                 continue
-            items.append((h, np.array(h.organ.particle_positions, dtype=float)))
+            items.append((h, np.array(h.organ.particle_positions, dtype=float),
+                          h.coupling.detector.tool_shapes()))
             versions[h.name] = h.version
         if not items:
             return None
 
         def job():
-            meshes = [(h, *self._render_mesh(h, x)) for h, x in items]
+            meshes = [(h, *self._render_mesh(h, x, shapes)) for h, x, shapes in items]
 
             def commit():
                 for h, local, normals in meshes:

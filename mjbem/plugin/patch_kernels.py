@@ -1,0 +1,171 @@
+"""Compiled kernels of the sub-element contact correction (:mod:`mjbem.plugin.patch`): the pairs
+of a constraint set (distances, directions, taper, the coarse near field read from the hat
+table) and the corrected capacitance matrix for given patch radii. At module level, so that
+numba's on-disk cache serves them across processes.
+
+Both walk only the pairs closer than the cutoff (the correction is exactly zero beyond it), so
+a step's cost grows with the number of touched points times the points within a few elements
+of each, not with their square.
+"""
+
+import numpy as np
+from numba import njit
+
+CURVED = 0          # mjbem.plugin.patch.CURVED: Hertz's pressure; else a flat punch
+
+
+@njit(cache=True)
+def hat_at(ptr, idx, val, k, m):
+    """``H(k, x_m)`` from the hat table (CSR, row ``k`` sorted by vertex), 0 beyond its reach."""
+    lo, hi = ptr[k], ptr[k + 1]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if idx[mid] < m:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo < ptr[k + 1] and idx[lo] == m:
+        return val[lo]
+    return 0.0
+
+
+@njit(cache=True)
+def pairs(points, dirs, rest, normals, corners, weights, ptr, idx, val, edge, cutoff,
+          taper_start, tangential, e_star):
+    """What the correction of a constraint set needs besides the patch radii.
+
+    Returns ``r (c, c)`` the points' rest distances (m), ``factor (c, c)`` the directions'
+    factor times the taper over ``E*`` (m^2/N; zero beyond ``cutoff`` edges and on held
+    points) and ``coarse (c, c)`` the coarse near field ``sum_m sum_k w_im w_jk H(k, x_m)``
+    (1/m) on the pairs whose factor is not zero."""
+    c = points.shape[0]
+    r = np.zeros((c, c))
+    factor = np.zeros((c, c))
+    coarse = np.zeros((c, c))
+    cn = np.empty(c)
+    held = np.empty(c, np.bool_)
+    for i in range(c):
+        p = points[i]
+        cn[i] = dirs[i, 0] * normals[p, 0] + dirs[i, 1] * normals[p, 1] + dirs[i, 2] * normals[p, 2]
+        held[i] = weights[p, 0] == 0.0 and weights[p, 1] == 0.0 and weights[p, 2] == 0.0
+    far = cutoff * edge
+    for i in range(c):
+        pi = points[i]
+        for j in range(c):
+            pj = points[j]
+            d0 = rest[pi, 0] - rest[pj, 0]
+            d1 = rest[pi, 1] - rest[pj, 1]
+            d2 = rest[pi, 2] - rest[pj, 2]
+            rij = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            r[i, j] = rij
+            if rij >= far or held[i] or held[j]:
+                continue
+            t = (rij / edge - taper_start) / (cutoff - taper_start)
+            t = min(max(t, 0.0), 1.0)
+            taper = 0.5 * (1.0 + np.cos(np.pi * t))
+            ee = dirs[i, 0] * dirs[j, 0] + dirs[i, 1] * dirs[j, 1] + dirs[i, 2] * dirs[j, 2]
+            nn = cn[i] * cn[j]
+            factor[i, j] = (nn + tangential * (ee - nn)) * taper / e_star
+            s = 0.0
+            for a in range(3):
+                wa = weights[pi, a]
+                if wa == 0.0:
+                    continue
+                m = corners[pi, a]
+                for b in range(3):
+                    wb = weights[pj, b]
+                    if wb != 0.0:
+                        s += wa * wb * hat_at(ptr, idx, val, corners[pj, b], m)
+            coarse[i, j] = s
+    return r, factor, coarse
+
+
+@njit(cache=True)
+def corrected(A0, r, factor, coarse, kind, radius):
+    """``A0`` with ``dA = factor (patch_j(r_ij) - coarse)`` added on its leading ``c x c``
+    block (``c = len(radius)``, the contact rows; grasp rows after them keep ``A0``):
+    ``patch_j`` the half-space displacement per unit force times ``E*`` of Hertz's pressure of
+    radius ``radius[j]`` (``kind[j] == CURVED``) or of a flat punch of that radius."""
+    A = A0.copy()
+    c = radius.shape[0]
+    for j in range(c):
+        a = radius[j]
+        hertz = kind[j] == CURVED
+        for i in range(c):
+            f = factor[i, j]
+            if f == 0.0:
+                continue
+            rij = r[i, j]
+            if hertz:
+                if rij <= a:
+                    q = rij / a
+                    u = 3.0 * (2.0 - q * q) / (8.0 * a)
+                else:
+                    s = rij / a
+                    u = 3.0 / (4.0 * np.pi * a) * ((2.0 - s * s) * np.arcsin(1.0 / s)
+                                                   + np.sqrt(s * s - 1.0))
+            elif rij <= a:
+                u = 0.5 / a
+            else:
+                u = np.arcsin(a / rij) / (np.pi * a)
+            A[i, j] += f * (u - coarse[i, j])
+    return A
+
+
+@njit(cache=True)
+def radii(z, group, kind, tool, radius, history, iteration, e_star, min_radius):
+    """The patch radii for the next solve of a step's fixed point, from this solve's forces.
+
+    Per patch ``q`` (``group``: the patch of each contact row) its force ``F_q`` (the sum of
+    its rows' ``z > 0``) and its count of rows in contact ``N_q``; then per row Hertz's
+    ``(3 F R / (4 E*))^(1/3)`` (curved, ``tool`` = R) or the footprint over ``sqrt(N_q)``
+    (flat, ``tool`` = its radius), floored at ``min_radius``. The curved patches' forces go
+    through a secant step in ``log F`` on the map ``F_used -> F_solved``, whose fixed point is
+    the step's answer: Hertz on a half-space has ``log F' = log F / 3 + c`` (rate 1/3, taken
+    while there is no secant yet); the body's compliance in series lowers the rate (the
+    secant's estimate, clipped to [0, 0.5]); the first solve's forces are taken as they are
+    (its radii came from the depths, not from a force).
+
+    ``history (3, patches)``: the logs used for this solve, the previous ones, the previous
+    solve's logs (written); ``iteration``: 0 for the step's first solve. Returns the radii
+    ``(c,)`` and the largest relative change of a loaded row's radius against ``radius``.
+    """
+    c = z.shape[0]
+    ng = history.shape[1]
+    force = np.zeros(ng)
+    count = np.zeros(ng)
+    for i in range(c):
+        if z[i] > 0.0:
+            force[group[i]] += z[i]
+            count[group[i]] += 1.0
+    for q in range(ng):
+        if force[q] <= 0.0:
+            continue
+        g = np.log(force[q])
+        if iteration == 0:
+            x_next = g
+        else:
+            x = history[0, q]
+            rate = 1.0 / 3.0
+            if iteration >= 2:
+                dx = x - history[1, q]
+                if abs(dx) > 1e-12:
+                    rate = min(max((g - history[2, q]) / dx, 0.0), 0.5)
+            x_next = (g - rate * x) / (1.0 - rate)
+        history[1, q] = history[0, q]
+        history[2, q] = g
+        history[0, q] = x_next
+        force[q] = np.exp(x_next)
+    out = np.empty(c)
+    change = 0.0
+    for i in range(c):
+        q = group[i]
+        if kind[i] == CURVED:
+            a = np.cbrt(3.0 * force[q] * tool[i] / (4.0 * e_star))
+        else:
+            a = tool[i] / np.sqrt(max(count[q], 1.0))
+        a = max(a, min_radius)
+        out[i] = a
+        if z[i] > 0.0:
+            change = max(change, abs(a - radius[i]) / radius[i])
+    return out, change
