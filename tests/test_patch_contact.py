@@ -2,15 +2,9 @@
 the analytic solutions on a thick block: a 12 x 12 x 6 cm box-like organ bonded (held) on its
 bottom face, E = 100 kPa, pressed straight down at its top centre by a rigid mocap tool.
 
-References:
-
-- spheres: Hertz's ``F = 4/3 E* sqrt(R) d^1.5`` (``E* = E / (1 - nu^2)``) with Dimitriadis et
-  al.'s correction for a bonded layer of thickness ``h`` (Biophys. J. 82, 2002, eqs. 10-11 with
-  their bonded-sample ``alpha_0(nu)``, ``beta_0(nu)``), ``x = sqrt(R d) / h``;
-- a cylinder's flat end: Boussinesq's rigid punch ``F = 2 a E* d``, with the same layer
-  correction to second order in ``a / h`` (``1 / (1 + 2 alpha_0 x / pi)``, ``x = a / h``: the
-  first two terms of Dimitriadis' series, which come from the layer's far-field compliance and
-  hold for any pressure distribution; their third-order term is below 0.02 % here).
+References (:mod:`mjbem.reference.contact`): Hertz's law with Dimitriadis et al.'s correction
+for a bonded layer (Biophys. J. 82, 2002) for the spheres, Boussinesq's rigid flat punch with
+the same layer's far-field correction for a cylinder's flat end.
 
 The targets are issue 11's: within 8 % of the corrected laws for R = 2.5-20 mm pressed to
 ``d = 0.3 R`` (at most 3 mm), nu 0.3-0.5, and for the punches; the force ratio between the
@@ -24,14 +18,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjbem.organ.material import Material
-from mjbem.organ.organ import Organ
 from mjbem.plugin.coupling import OrganCoupling
 from mjbem.plugin.scene import load_scene
-from mjbem.reference.scenes import MOCAP_PROBE, _plate_mesh, body_scene, particle_surfaces
+from mjbem.reference import contact as ref
+from mjbem.reference.scenes import MOCAP_PROBE
 
-E, NU, H = 100e3, 0.49, 0.06
-SIZE = (0.12, 0.12, H)
+E, NU = 100e3, 0.49
+H = ref.BLOCK_SIZE[2]
 
 
 @pytest.fixture(scope="module")
@@ -40,65 +33,22 @@ def blocks():
 
     def get(n, mask_scale=None, nu=NU):
         if (n, mask_scale, nu) not in cache:
-            v, f = _plate_mesh(SIZE, n)
-            fixed = v[:, 2] < v[:, 2].min() + 1e-6            # bonded bottom face
-            mat = Material.porcine_liver().replace(young_modulus=E, poisson_ratio=nu)
-            cache[n, mask_scale, nu] = Organ(particle_surfaces(v, f, fixed), mat, fixed=fixed,
-                                             mask_scale=mask_scale)
+            cache[n, mask_scale, nu] = ref.block_organ(n, nu, E, mask_scale=mask_scale)
         return cache[n, mask_scale, nu]
 
     return get
 
 
-def _layer(nu):
-    """Dimitriadis' bonded-layer coefficients alpha_0, beta_0."""
-    alpha = -(1.2876 - 1.4678 * nu + 1.3442 * nu**2) / (1.0 - nu)
-    beta = (0.6387 - 1.0277 * nu + 1.5164 * nu**2) / (1.0 - nu)
-    return alpha, beta
-
-
 def corrected_hertz(R, d, nu=NU):
-    """Hertz with the bonded-layer correction, N."""
-    x = np.sqrt(R * d) / H
-    a0, b0 = _layer(nu)
-    pi = np.pi
-    series = (1.0 - 2.0 * a0 / pi * x + 4.0 * a0**2 / pi**2 * x**2
-              - 8.0 / pi**3 * (a0**3 + 4.0 * pi**2 / 15.0 * b0) * x**3
-              + 16.0 * a0 / pi**4 * (a0**3 + 3.0 * pi**2 / 5.0 * b0) * x**4)
-    return 4.0 / 3.0 * E / (1.0 - nu**2) * np.sqrt(R) * d**1.5 * series
+    return ref.corrected_hertz(E, nu, R, d, H)
 
 
 def corrected_punch(a, d, nu=NU):
-    """Boussinesq's flat punch with the layer's far-field correction, N."""
-    a0, _ = _layer(nu)
-    return 2.0 * a * E / (1.0 - nu**2) * d / (1.0 + 2.0 * a0 / np.pi * a / H)
-
-
-def press_tool(organ, geoms, depths, bottom):
-    """The settled force (N, up) of a mocap body with ``geoms`` (its lowest point ``bottom`` m
-    below the body's origin) lowered over 60 steps to each depth and held 10, and the coupling."""
-    xml = body_scene("probe", geoms, mocap=True, option="", world=['<light pos="0 0 1"/>'])
-    xml = xml.format(dt=0.002, x=0, y=0, z=0.2)
-    model, data, plugin = load_scene(mujoco.MjSpec.from_string(xml), organs={"organ": organ})
-    cp = plugin.organs["organ"].coupling
-    rest = cp.points.rest
-    top = np.flatnonzero(rest[:, 2] > rest[:, 2].max() - 1e-9)
-    p = rest[top[np.argmin(np.linalg.norm(rest[top, :2], axis=1))]]
-    forces = []
-    for d in depths:
-        plugin.reset()
-        for z in np.r_[np.linspace(p[2] + bottom + 1e-3, p[2] + bottom - d, 60), np.full(10, p[2] + bottom - d)]:
-            data.mocap_pos[0] = [p[0], p[1], z]
-            plugin.step()
-        forces.append(float(plugin.force("organ")[2]))
-    return np.array(forces), cp
+    return ref.corrected_punch(E, nu, a, d, H)
 
 
 def press(organ, R, depths):
-    """:func:`press_tool` with the probe's sphere tip (and capsule shaft) of radius ``R``."""
-    geoms = ['<geom name="tip" type="sphere" size="{r}"/>',
-             '<geom name="shaft" type="capsule" size="{r} 0.05" pos="0 0 0.05"/>']
-    return press_tool(organ, [g.replace("{r}", repr(R)) for g in geoms], depths, R)
+    return ref.press_sphere(organ, R, depths)
 
 
 SPHERES = [0.0025, 0.005, 0.01, 0.02]
@@ -132,8 +82,7 @@ def test_flat_punch_is_boussinesq(blocks, a):
     """A cylinder's flat end pressed 0.5 mm: a 2 mm punch presses one or two points, a 5 mm one
     tiles its footprint with several (:meth:`PatchCorrection.radius`)."""
     d = 0.0005
-    (F,), _ = press_tool(blocks(1200), [f'<geom type="cylinder" size="{a} 0.02" pos="0 0 0.02"/>'],
-                         [d], 0.0)
+    (F,), _ = ref.press_tool(blocks(1200), ref.punch_geoms(a), [d], 0.0)
     assert F == pytest.approx(corrected_punch(a, d), rel=0.08)
 
 
@@ -200,5 +149,44 @@ def test_vectorized_hat_row_is_the_half_space_hat(blocks):
     k = int(np.argmax(v[:, 2] - np.abs(v[:, 0]) - np.abs(v[:, 1])))
     near = np.flatnonzero(np.linalg.norm(v - v[k], axis=1) < 0.03)
     row = hat_row(v, f, _stars(f, len(v))[k], k, v[near])
-    ref = [hat_normal(v, f, k, v[m]) for m in near[:12]]
-    assert row[:12] == pytest.approx(ref, rel=1e-12)
+    expected = [hat_normal(v, f, k, v[m]) for m in near[:12]]
+    assert row[:12] == pytest.approx(expected, rel=1e-12)
+
+
+def test_compiled_correction_is_the_formula(blocks):
+    """``dA`` of two contact points from the compiled kernels (the cached hat table, the taper,
+    the directions) against the module's formula evaluated here with the half-space functions:
+    ``s_ij / E* [patch_j(r_ij) - sum_m sum_k w_im w_jk H(k, x_m)] taper(r_ij)``."""
+    from mjbem.bem import halfspace as hs
+    from mjbem.plugin import patch
+
+    organ = blocks(600)
+    model = mujoco.MjModel.from_xml_string("<mujoco/>")
+    cp = OrganCoupling(organ, model, [])
+    pc = cp._patch
+    pts = cp.points
+    top = np.flatnonzero((pts.rest[:, 2] > pts.rest[:, 2].max() - 1e-9) & (pc.weights > 0).all(axis=1))
+    i = top[np.argmin(np.linalg.norm(pts.rest[top, :2], axis=1))]
+    j = top[np.argsort(np.abs(np.linalg.norm(pts.rest[top] - pts.rest[i], axis=1) - 1.8 * pc.edge))[0]]
+    sel = np.array([i, j])
+    e = np.array([[0.0, 0.0, -1.0], [0.3, 0.0, -1.0]])
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    radius = np.array([0.002, 0.003])
+    kind = np.array([patch.CURVED, patch.FLAT])
+    dA = pc.matrix(sel, e, kind, radius)
+    v, f = pc.vertices, pc.faces
+    expected = np.zeros((2, 2))
+    for a in range(2):
+        for b in range(2):
+            r = np.linalg.norm(pts.rest[sel[a]] - pts.rest[sel[b]])
+            t = np.clip((r / pc.edge - patch.TAPER_START) / (patch.CUTOFF - patch.TAPER_START), 0, 1)
+            taper = 0.5 * (1 + np.cos(np.pi * t)) if r < patch.CUTOFF * pc.edge else 0.0
+            cn = np.array([e[q] @ pts.normals[sel[q]] for q in range(2)])
+            s = cn[a] * cn[b] + pc.tangential * (e[a] @ e[b] - cn[a] * cn[b])
+            law = hs.hertz_normal if kind[b] == patch.CURVED else hs.punch_normal
+            coarse = sum(pc.weights[sel[a], p] * pc.weights[sel[b], q]
+                         * hs.hat_normal(v, f, pts.corners[sel[b], q], v[pts.corners[sel[a], p]])
+                         for p in range(3) for q in range(3))
+            expected[a, b] = s / pc.e_star * (float(law(r, radius[b])) - coarse) * taper
+    assert abs(expected[0, 1]) > 1e-3 * abs(expected[0, 0])        # the pair is in the taper
+    np.testing.assert_allclose(dA, expected, rtol=1e-10, atol=1e-12 * np.abs(expected).max())

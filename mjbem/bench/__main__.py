@@ -17,6 +17,7 @@ BENCHMARKS = {
     "report": "mjbem.bench.report",
     "costs": "mjbem.bench.costs",
     "latency": "mjbem.bench.latency",
+    "contact": "mjbem.bench.contact",
 }
 
 

@@ -1,9 +1,11 @@
 """Contact detection: which contact points the instrument geoms reach, along which line, how deep.
 
 - a point near an instrument geom gets a direction ``m`` towards it: minus the geom's outward
-  normal at the point closest to the point's target, at the geom's *last* pose, frozen while the
-  point stays in contact (the problem is then linear while a press is held, and a geom that
-  crossed the point in one step still pushes it the way it came: no tunnelling at 1 m/s); the
+  normal at the point closest to the point's target, at the geom's *last* pose, frozen from the
+  point's first contact while it stays in contact or near the geom (one of its candidates: a
+  rim point that lets go for a step comes back along the same line, not along a new one that
+  asks for another depth); the problem is then linear while a press is held, and a geom that
+  crossed the point in one step still pushes it the way it came: no tunnelling at 1 m/s; the
   frozen direction holds for the geoms of that body only: another body (the other jaw of a
   grasper) meets the point as a new point, along its own normal (along the first jaw's line the
   second may lie beyond the point and ask for a push through it);
@@ -11,7 +13,11 @@
   ``-m`` must reach ``-lo`` (small-deformation contact, linear in the displacements), capped at
   :data:`MAX_INDENTATION`, beyond which the instrument is reported as overdriven;
 - a geom that starts touching from inside the organ (started inside, teleported in) is reported
-  and exerts no force until it is out.
+  and exerts no force until it is out;
+- a flat geom (box, cylinder) that already touches takes no new point whose target is inside it
+  at both poses (its direction would fall back to the rest normal) or that lies beyond its far
+  side along its line: a thin jaw meeting the tissue edge-on asked such points for a push of
+  4.5 mm through the jaw (:func:`mjbem.plugin.kernels.detect`).
 
 The broadphase looks the coarse targets up in a grid of their rest positions grown by the
 largest target displacement (:class:`RestGrid`), and a geom known to be farther from the organ
