@@ -664,6 +664,19 @@ def _pct(v):
     return f"{v:5.0f}"
 
 
+def _scene_spec(scene, contact=None):
+    """The scene's file, or its spec with every organ's ``contact=`` set."""
+    if contact is None:
+        return SCENES[scene]
+    from mjbem.plugin.scene import spec_from_file
+
+    spec = spec_from_file(SCENES[scene])
+    for text in spec.texts:
+        if text.name.startswith("mjbem:organ:"):
+            text.data = f"{text.data}; contact={contact}"
+    return spec
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("--steps", type=int, default=None,
                         help=f"timed steps per scene and scenario (default {DEFAULT_STEPS}; "
@@ -679,6 +692,9 @@ def add_arguments(parser) -> None:
                         help="run each scenario this many times (the same steps: the motion is "
                              "deterministic) and report also the per-step minimum over the runs: "
                              "the step's own cost, with a loaded machine's preemptions removed")
+    parser.add_argument("--contact", choices=("patch", "mask"), default=None,
+                        help="the organs' contact model (default: the scenes', the physical "
+                             "patch contact; mask: the paper's pressure mask, for comparison)")
     parser.add_argument("--save", default=None,
                         help="write the per-step records to this .npz (for profiling)")
 
@@ -701,7 +717,7 @@ def main(args=None) -> int:
     frames = args.frames if args.frames is not None else (QUICK_FRAMES if args.quick else DEFAULT_FRAMES)
     results, renders, saved = {}, {}, {}
     for scene in args.scenes:
-        model, data, plugin = mjbem.load_scene(SCENES[scene])
+        model, data, plugin = mjbem.load_scene(_scene_spec(scene, args.contact))
         for scenario in args.scenarios:
             t0 = time.perf_counter()
             r = run_scenario(model, data, plugin, scenario, steps)

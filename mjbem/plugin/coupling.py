@@ -675,7 +675,7 @@ class OrganCoupling:
             # the whole force of the body's curved geoms) and contact counts (a flat one's);
             # a ~ F^(1/3): a relative change of FORCE_RTOL / 3 in a is FORCE_RTOL in F
             a, change = self._patch.next_radii(z[:nc], group, kind, tool, a, history, k)
-            if change <= patch.FORCE_RTOL / 3:
+            if change <= (patch.FORCE_RTOL / 3 if new.any() else patch.LAG_RTOL):
                 break
         self.stats["patch_iterations"] = k + 1
         self._forget_patches()

@@ -93,7 +93,7 @@ from mjbem.bem import halfspace as hs
 from mjbem.plugin import patch_kernels
 from mjbem.constants import TINY
 
-__all__ = ["PatchCorrection", "hat_row", "hat_table", "cached_hat_table", "CUTOFF", "TAPER_START", "MAX_ITERATIONS", "FORCE_RTOL",
+__all__ = ["PatchCorrection", "hat_row", "hat_table", "cached_hat_table", "CUTOFF", "TAPER_START", "MAX_ITERATIONS", "FORCE_RTOL", "LAG_RTOL",
            "MIN_RADIUS_FRACTION", "CURVED", "FLAT", "tool_radii"]
 
 #: The correction is exactly zero beyond this many coarse edge lengths.
@@ -104,6 +104,12 @@ TAPER_START = 1.5
 MAX_ITERATIONS = 8
 #: They stop when the forces change by less than this, relative to the largest.
 FORCE_RTOL = 1.0e-4
+#: ... or, for patches that were in contact at the last step, when the radii change by less
+#: than this (relative): the step keeps its forces and the next step starts from the new radii,
+#: so a moving press runs one solve a step and the fixed point converges over the steps
+#: (a held press to FORCE_RTOL within a few steps; the radius lags a moving press by about one
+#: step's change, 0.1-0.3 % of the force).
+LAG_RTOL = 3.0e-3
 #: Patch radii are at least this fraction of the coarse edge length.
 MIN_RADIUS_FRACTION = 0.02
 

@@ -638,7 +638,8 @@ def load_scene(path, *, organs: dict | None = None):
     Parameters
     ----------
     path : str or path or mujoco.MjSpec
-        The scene file (or a spec already loaded).
+        The scene file (or a spec already loaded; relative ``model=`` paths are then taken from
+        its ``modelfiledir``).
     organs : dict of str -> Organ, optional
         Ready :class:`mjbem.organ.organ.Organ` objects for declared organs (by name), in the organ's
         own frame; they replace the declaration's ``model`` (material keys are then ignored).
@@ -651,8 +652,8 @@ def load_scene(path, *, organs: dict | None = None):
     """
     import mujoco
 
-    if isinstance(path, mujoco.MjSpec):
-        spec, base_dir = path, Path.cwd()
+    if isinstance(path, mujoco.MjSpec):          # relative model= paths: from its file's folder
+        spec, base_dir = path, Path(path.modelfiledir or ".").resolve()
     else:
         path = Path(path)
         spec = spec_from_file(path)
