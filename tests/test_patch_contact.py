@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 
 from mjbem.plugin.coupling import OrganCoupling
-from mjbem.plugin.scene import load_scene
 from mjbem.reference import contact as ref
 from mjbem.reference.scenes import MOCAP_PROBE
 

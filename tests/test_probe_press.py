@@ -18,7 +18,6 @@ patch the force fell by 0.0055 N in a step (63 % of the median); without the kep
 jumped by 57 medians.
 """
 
-import mujoco
 import numpy as np
 import pytest
 

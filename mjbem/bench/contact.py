@@ -52,7 +52,8 @@ def block_rows(poisson, radii, n=1200):
             punches.append(F / float(ref.corrected_punch(E, nu, a, 0.0005, h)))
         (small,), _ = ref.press_sphere(organ, 0.0025, [0.00075])
         (large,), _ = ref.press_sphere(organ, 0.02, [0.00075])
-        analytic = ref.corrected_hertz(E, nu, 0.02, 0.00075, h) / ref.corrected_hertz(E, nu, 0.0025, 0.00075, h)
+        analytic = (ref.corrected_hertz(E, nu, 0.02, 0.00075, h)
+                    / ref.corrected_hertz(E, nu, 0.0025, 0.00075, h))
         rows.append((nu, spheres, punches, large / small / float(analytic)))
     return rows
 
@@ -93,7 +94,8 @@ def main(args) -> int:
     print("\nliver (its model, E 100 kPa, nu 0.48), the right lobe's dome: force (N) and its ratio "
           "to Hertz's half-space law")
     for R, F, hertz in liver_rows(radii, depths):
-        cells = "  ".join(f"d {d * 1e3:g} mm {f:6.3f} N ({f / hz:4.2f})" for d, f, hz in zip(depths, F, hertz))
+        cells = "  ".join(f"d {d * 1e3:g} mm {f:6.3f} N ({f / hz:4.2f})"
+                          for d, f, hz in zip(depths, F, hertz))
         print(f"  R {R * 1e3:4g} mm: {cells}")
     resolutions = RESOLUTIONS[:2] if quick else RESOLUTIONS
     print("\nthe dome press over the coarse mesh's resolution: force (N)")

@@ -508,7 +508,7 @@ class OrganCoupling:
             if dynamic:
                 K = Kd
             ac = active[: len(cand)]
-            # directions stay fixed while a point is in contact
+            # directions stay fixed while a point is in contact or near the tool
             self.detector.keep_in_contact(cand[ac], cgeom[ac], mdir[ac], cand)
             f_pts, f_org, f_owner, nodes, nodal, instrument = solve_kernels.loads(
                 cand, cgeom, mdir, gp, gbody, ginstr, z, self._geom_body, self._geom_instrument,

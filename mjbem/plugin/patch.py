@@ -93,8 +93,9 @@ from mjbem.bem import halfspace as hs
 from mjbem.plugin import patch_kernels
 from mjbem.constants import TINY
 
-__all__ = ["PatchCorrection", "hat_row", "hat_table", "cached_hat_table", "CUTOFF", "TAPER_START", "MAX_ITERATIONS", "FORCE_RTOL", "LAG_RTOL",
-           "MIN_RADIUS_FRACTION", "CURVED", "FLAT", "tool_radii"]
+__all__ = ["PatchCorrection", "hat_row", "hat_table", "cached_hat_table", "CUTOFF", "TAPER_START",
+           "MAX_ITERATIONS", "FORCE_RTOL", "LAG_RTOL", "MIN_RADIUS_FRACTION", "CURVED", "FLAT",
+           "tool_radii"]
 
 #: The correction is exactly zero beyond this many coarse edge lengths.
 CUTOFF = 2.5

@@ -84,7 +84,8 @@ def press_tool(organ, geoms, depths, bottom, site=None, steps=60, hold=10, organ
     """The settled force (N, its magnitude) of a mocap body with ``geoms`` (its lowest point
     ``bottom`` m below the body's origin) lowered over ``steps`` steps of 2 ms from 1 mm above
     ``site`` (organ frame, or a function of the contact points' rest positions giving it;
-    default the contact point at the organ's top nearest its top centre) to each depth below it and held ``hold`` steps; and the coupling. ``organ`` an
+    default the contact point at the organ's top nearest its top centre) to each depth below
+    it and held ``hold`` steps; and the coupling. ``organ`` an
     :class:`~mjbem.organ.organ.Organ`, or a model folder (then ``organ_keys``, e.g.
     ``"; coarse_vertices=600"``, go into its scene entry)."""
     import mujoco
@@ -110,8 +111,8 @@ def press_tool(organ, geoms, depths, bottom, site=None, steps=60, hold=10, organ
     forces = []
     for d in np.atleast_1d(depths):
         plugin.reset()
-        for z in np.r_[np.linspace(site[2] + bottom + 1e-3, site[2] + bottom - d, steps),
-                       np.full(hold, site[2] + bottom - d)]:
+        top, low = site[2] + bottom + 1e-3, site[2] + bottom - d
+        for z in np.r_[np.linspace(top, low, steps), np.full(hold, low)]:
             data.mocap_pos[0] = [site[0], site[1], z]
             plugin.step()
         forces.append(float(np.linalg.norm(plugin.force("organ"))))
