@@ -53,7 +53,8 @@ ENV_PRECOMPILE = "MJBEM_PRECOMPILE"
 
 def _signatures() -> list:
     """The step kernels, longest compile first (the background processes take them in this
-    order: longest-first keeps them equally busy): [(module, function, argument types)], the
+    order: longest-first keeps them equally busy; the hat table's kernel, needed while the organ
+    loads, before them): [(module, function, argument types)], the
     types the runtime calls them with (a test runs the liver scene after :func:`precompile` and
     finds nothing compiled)."""
     from numba import types as T
@@ -79,6 +80,9 @@ def _signatures() -> list:
         T.Tuple((i8_1,) * 6 + (f8_1, f8_1, f8_2, i8_1)),             # scratch
         T.UniTuple(f8, 5))                                           # limits
     return [  # compile seconds measured alone on the 2-core CI machine
+        # first: the organ's load needs it (its contact patches' hat table), the steps the rest
+        ("mjbem.plugin.patch_kernels", "hat_rows",                                       # 4
+         (f8_2, i8_2, i8_1, i8_1, i8_1, i8_1, i8_1, f8_1, f8_1, f8)),
         ("mjbem.plugin.kernels", "detect", detect),                                      # 11
         ("mjbem.plugin.solve_kernels", "contacts",                                       # 7
          (f8_2, f8_1, b1_1, b1_1, b1, f8, f8, i8, i8, f8)),

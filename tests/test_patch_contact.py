@@ -150,6 +150,12 @@ def test_vectorized_hat_row_is_the_half_space_hat(blocks):
     row = hat_row(v, f, _stars(f, len(v))[k], k, v[near])
     expected = [hat_normal(v, f, k, v[m]) for m in near[:12]]
     assert row[:12] == pytest.approx(expected, rel=1e-12)
+    # the compiled table (what the runtime reads) holds the same row
+    from mjbem.plugin.patch import hat_table
+
+    indptr, indices, values = hat_table(v, f, np.array([k]), 0.03)
+    assert np.array_equal(indices[indptr[k]:indptr[k + 1]], near)
+    np.testing.assert_allclose(values[indptr[k]:indptr[k + 1]], row, rtol=1e-12, atol=0)
 
 
 def test_compiled_correction_is_the_formula(blocks):

@@ -49,10 +49,12 @@ STEP = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_nothing_compiles_after_the_precompile(tmp_path):
-    """A fresh numba cache: the background compile leaves no step kernel missing, and the main
-    job's press and grasp then loads every step kernel from the cache (a hit) and compiles none
-    (no miss): the signatures in mjbem.compiling are the ones the runtime passes."""
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"), MJBEM_QUIET="1")
+    """A fresh numba cache (and a fresh operator cache, as on a fresh install: the organ's load
+    then computes its hat table): the background compile leaves no step kernel missing, and the
+    main job's press and grasp then loads every step kernel from the cache (a hit) and compiles
+    none (no miss): the signatures in mjbem.compiling are the ones the runtime passes."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"), MJBEM_QUIET="1",
+               MJBEM_CACHE_DIR=str(tmp_path / "operators"))
     run = lambda what: subprocess.run(  # noqa: E731
         [sys.executable, "-c", STEP, what], env=env, capture_output=True, text=True,
         timeout=900, check=True).stdout.strip().splitlines()[-1]

@@ -259,7 +259,8 @@ def hat_table(vertices, faces, loaded, reach):
     """``H(k, x_m)`` (:func:`mjbem.bem.halfspace.hat_normal`, 1/m) for every vertex ``k`` of
     ``loaded`` and every vertex ``m`` within ``reach`` (m) of it, as CSR rows over all
     vertices (the rows of vertices not in ``loaded`` empty; each row's columns sorted).
-    About 1 ms per loaded vertex (:func:`hat_row`).
+    Compiled (:func:`mjbem.plugin.patch_kernels.hat_rows`, the quadrature of :func:`hat_row`):
+    about 0.3 s for the liver's 1200 vertices.
 
     Returns
     -------
@@ -272,17 +273,26 @@ def hat_table(vertices, faces, loaded, reach):
     v = np.ascontiguousarray(vertices, dtype=float)
     f = np.ascontiguousarray(faces, dtype=np.int64)
     n = len(v)
-    stars = _stars(f, n)
-    tree = cKDTree(v)
-    rows = [np.zeros(0, np.int64)] * n
-    vals = [np.zeros(0)] * n
-    for k in np.asarray(loaded, dtype=np.int64):
-        near = np.sort(np.asarray(tree.query_ball_point(v[k], reach), dtype=np.int64))
-        rows[k] = near
-        vals[k] = hat_row(v, f, stars[k], int(k), v[near])
-    indptr = np.zeros(n + 1, np.int64)
-    indptr[1:] = np.cumsum([len(r) for r in rows])
-    return indptr, np.concatenate(rows), np.concatenate(vals)
+    loaded = np.ascontiguousarray(loaded, dtype=np.int64)
+    order = np.argsort(f.ravel(), kind="stable")
+    star_ptr = np.r_[0, np.cumsum(np.bincount(f.ravel(), minlength=n))].astype(np.int64)
+    star_faces = np.ascontiguousarray(order // 3, dtype=np.int64)
+    near = cKDTree(v).query_ball_point(v[loaded], reach)
+    rows = [np.sort(np.asarray(r, dtype=np.int64)) for r in near]
+    near_ptr = np.r_[0, np.cumsum([len(r) for r in rows])].astype(np.int64)
+    near_idx = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    vals = patch_kernels.hat_rows(v, f, star_ptr, star_faces, loaded, near_ptr, near_idx,
+                                  _GX, _GW, TINY)
+    # CSR over all vertices: loaded vertex k's row, the others empty
+    counts = np.zeros(n, np.int64)
+    counts[loaded] = np.diff(near_ptr)
+    indptr = np.r_[0, np.cumsum(counts)].astype(np.int64)
+    indices = np.zeros(len(near_idx), np.int64)
+    values = np.zeros(len(near_idx))
+    for r, k in enumerate(loaded):
+        indices[indptr[k]:indptr[k + 1]] = near_idx[near_ptr[r]:near_ptr[r + 1]]
+        values[indptr[k]:indptr[k + 1]] = vals[near_ptr[r]:near_ptr[r + 1]]
+    return indptr, indices, values
 
 
 #: Version of :func:`hat_table`'s method, part of its cache key.

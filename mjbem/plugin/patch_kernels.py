@@ -169,3 +169,75 @@ def radii(z, group, kind, tool, radius, history, iteration, e_star, min_radius):
         if z[i] > 0.0:
             change = max(change, abs(a - radius[i]) / radius[i])
     return out, change
+
+
+@njit(cache=True)
+def _cross(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@njit(cache=True)
+def hat_rows(vertices, faces, star_ptr, star_faces, loaded, near_ptr, near_idx, gx, gw, tiny):
+    """The hat table's values: for each vertex ``k = loaded[r]`` and each vertex
+    ``m = near_idx[near_ptr[r]:near_ptr[r + 1]]``, ``H(k, x_m)`` (1/m), the half-space
+    displacement ``E* u_z / F`` at ``x_m`` of the hat traction of a unit nodal force at ``k``
+    (:func:`mjbem.bem.halfspace.hat_normal`, the same quadrature as
+    :func:`mjbem.plugin.patch.hat_row`: each of ``k``'s star triangles cut into three at the
+    target's projection, ``len(gx)^2`` Duffy points each, ``gx, gw`` the Gauss points on
+    [0, 1]). ``star_faces[star_ptr[k]:star_ptr[k + 1]]``: the faces around ``k``."""
+    out = np.zeros(near_idx.shape[0])
+    ng = gx.shape[0]
+    P = np.empty((3, 3))
+    for r in range(loaded.shape[0]):
+        k = loaded[r]
+        area = 0.0
+        for q in range(star_ptr[k], star_ptr[k + 1]):
+            f = star_faces[q]
+            corner = 0
+            for c in range(3):
+                P[c] = vertices[faces[f, c]]
+                if faces[f, c] == k:
+                    corner = c
+            n0, n1, n2 = _cross(P[1, 0] - P[0, 0], P[1, 1] - P[0, 1], P[1, 2] - P[0, 2],
+                                P[2, 0] - P[0, 0], P[2, 1] - P[0, 1], P[2, 2] - P[0, 2])
+            twice = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            area += twice / 6.0
+            s = max(twice, tiny)
+            n0, n1, n2 = n0 / s, n1 / s, n2 / s
+            ia, ib = (corner + 1) % 3, (corner + 2) % 3
+            hc0, hc1, hc2 = _cross(n0, n1, n2, P[ib, 0] - P[ia, 0], P[ib, 1] - P[ia, 1],
+                                   P[ib, 2] - P[ia, 2])
+            for t in range(near_ptr[r], near_ptr[r + 1]):
+                m = near_idx[t]
+                x0, x1, x2 = vertices[m, 0], vertices[m, 1], vertices[m, 2]
+                h = (x0 - P[0, 0]) * n0 + (x1 - P[0, 1]) * n1 + (x2 - P[0, 2]) * n2
+                a0, a1, a2 = x0 - h * n0, x1 - h * n1, x2 - h * n2          # the apex
+                # phi(xi) = hcross . (xi - ha) / twice, xi = apex + u d
+                pa = ((a0 - P[ia, 0]) * hc0 + (a1 - P[ia, 1]) * hc1 + (a2 - P[ia, 2]) * hc2) / twice
+                total = 0.0
+                for e in range(3):
+                    ie, je = (e + 1) % 3, (e + 2) % 3
+                    b0, b1, b2 = P[ie, 0] - a0, P[ie, 1] - a1, P[ie, 2] - a2      # b - apex
+                    c0, c1, c2 = P[je, 0] - P[ie, 0], P[je, 1] - P[ie, 1], P[je, 2] - P[ie, 2]
+                    s0, s1, s2 = _cross(b0, b1, b2, b0 + c0, b1 + c1, b2 + c2)
+                    signed = s0 * n0 + s1 * n1 + s2 * n2
+                    if not abs(signed) > 1e-14 * twice:
+                        continue
+                    for j in range(ng):
+                        v = gx[j]
+                        d0, d1, d2 = b0 + v * c0, b1 + v * c1, b2 + v * c2
+                        dd = d0 * d0 + d1 * d1 + d2 * d2
+                        pd = (d0 * hc0 + d1 * hc1 + d2 * hc2) / twice
+                        for i in range(ng):
+                            u = gx[i]
+                            dist = np.sqrt(u * u * dd + h * h)
+                            phi = pa + u * pd
+                            if dist > tiny:
+                                val = phi * u * signed / dist
+                            else:
+                                val = phi * abs(signed) / max(np.sqrt(dd), tiny)
+                            total += gw[i] * gw[j] * val
+                out[t] += total
+        for t in range(near_ptr[r], near_ptr[r + 1]):
+            out[t] /= np.pi * area
+    return out
