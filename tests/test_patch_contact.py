@@ -109,6 +109,19 @@ def test_two_resolutions_agree(blocks, R):
     assert coarse == pytest.approx(fine, rel=0.05)
 
 
+@pytest.mark.parametrize("half", [(0.01, 0.002), (0.005, 0.005)], ids=["jaw side", "square"])
+def test_box_face_is_a_rectangular_punch(blocks, half):
+    """A box pressed 0.5 mm with the face across the push (a jaw's 20 x 4 mm side, a 10 mm
+    square): its footprint is that face, whatever the box's other sides (Dobry and Gazetas'
+    rectangle, 1.18 / 1.006 times the equal-area disc; within 10 %: the fit's own accuracy is a
+    few percent). The smallest face's footprint made the jaw's side 0.56 of it."""
+    hx, hy = half
+    d = 0.0005
+    geoms = [f'<geom type="box" size="{hx} {hy} 0.00075" pos="0 0 0.00075"/>']
+    (F,), _ = ref.press_tool(blocks(1200), geoms, [d], 0.0)
+    assert F == pytest.approx(ref.corrected_rectangle(E, NU, hx, hy, d, H), rel=0.10)
+
+
 def test_patch_is_the_default_and_the_mask_a_choice(blocks):
     from mjbem.constants import DEFAULT_MASK_SCALE
     from mjbem.plugin.scene import parse_scene

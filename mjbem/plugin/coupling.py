@@ -275,13 +275,12 @@ class OrganCoupling:
             [k for k, ins in enumerate(self.instruments) for _ in ins.geoms], dtype=np.int64)
         self._geom_body = np.asarray(model.geom_bodyid[self._geoms], dtype=np.int64)
         self._names = [ins.name for ins in self.instruments]
-        # contact="patch": each geom's patch law (mjbem.plugin.patch.tool_radii)
-        self._geom_patch = (patch.tool_radii(model.geom_type[self._geoms], model.geom_size[self._geoms])
-                            if self.contact == "patch" else None)
-        # ... and its patch: the curved geoms of one body share one (a probe's tip and the
-        # shaft above it press one connected patch), flat ones have force-free radii
-        self._patch_group = (np.unique(2 * self._geom_body + self._geom_patch[0], return_inverse=True)[1]
-                             .astype(np.int64) if self.contact == "patch" else None)
+        # contact="patch": the geoms' types and sizes behind their patch laws
+        # (mjbem.plugin.patch.contact_laws), and the patches: the curved geoms of one body share
+        # one (a probe's tip and the shaft above it press one connected patch)
+        self._geom_kind = np.asarray(model.geom_type[self._geoms], dtype=np.int64)
+        self._geom_size = np.asarray(model.geom_size[self._geoms], dtype=float).reshape(-1, 3)
+        self._body_slot = np.unique(self._geom_body, return_inverse=True)[1].astype(np.int64)
 
         edge_max = float(np.max(np.linalg.norm(cv[cf] - cv[np.roll(cf, 1, axis=1)], axis=2)))
         self.detector = ContactDetector(
@@ -656,15 +655,16 @@ class OrganCoupling:
         if (not self.stats["matrix_reused"] or self._patch_pairs is None
                 or self._patch_pairs.r.shape[0] != nc):
             self._patch_pairs = self._patch.prepare(pts, e[:nc])
-        kind, tool = self._geom_patch[0][cgeom], self._geom_patch[1][cgeom]
-        group = self._patch_group[cgeom]
+        kind, tool = patch.contact_laws(self._geom_kind[cgeom], self._geom_size[cgeom],
+                                        self.detector.geom_frames()[cgeom], e[:nc])
+        group = 2 * self._body_slot[cgeom] + kind
         a = self._patch_radius[pts]
         new = ~(a > 0)
         if new.any():                        # points entering contact: from their depths
-            pressed = np.bincount(group, rhs[:nc] > 0, minlength=len(self._geoms))
+            pressed = np.bincount(group, rhs[:nc] > 0, minlength=2 * len(self._geoms))
             a = np.where(new, self._patch.initial_radius(kind, tool, rhs[:nc], pressed[group]), a)
             a = np.maximum(a, self._patch.min_radius)
-        history = np.zeros((3, len(self._geoms)))
+        history = np.zeros((3, 2 * len(self._geoms)))
         iters = 0
         for k in range(patch.MAX_ITERATIONS):
             A = self._patch.corrected(A0, kind, a, self._patch_pairs)

@@ -265,6 +265,10 @@ class ContactDetector:
         self.held_contacts = int(held)
         return Contacts(cand, req, cgeom, un, m)
 
+    def geom_frames(self) -> np.ndarray:
+        """(g, 3, 3): the geoms' rotations at this step (organ frame; columns their axes)."""
+        return self._last_pose[1]
+
     def tool_shapes(self) -> "ToolShapes":
         """The geoms pressing the organ this step, for the render mesh (:class:`ToolShapes`, a
         copy: a renderer on another thread may use it while the next steps run)."""

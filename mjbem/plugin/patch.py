@@ -93,9 +93,9 @@ from mjbem.bem import halfspace as hs
 from mjbem.plugin import patch_kernels
 from mjbem.constants import TINY
 
-__all__ = ["PatchCorrection", "hat_row", "hat_table", "cached_hat_table", "CUTOFF", "TAPER_START",
-           "MAX_ITERATIONS", "FORCE_RTOL", "LAG_RTOL", "MIN_RADIUS_FRACTION", "CURVED", "FLAT",
-           "tool_radii"]
+__all__ = ["PatchCorrection", "contact_laws", "END_ON_ANGLE", "hat_row", "hat_table",
+           "cached_hat_table", "CUTOFF", "TAPER_START",
+           "MAX_ITERATIONS", "FORCE_RTOL", "LAG_RTOL", "MIN_RADIUS_FRACTION", "CURVED", "FLAT"]
 
 #: The correction is exactly zero beyond this many coarse edge lengths.
 CUTOFF = 2.5
@@ -120,36 +120,51 @@ CURVED, FLAT = 0, 1
 _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX = 2, 3, 4, 5, 6   # mujoco.mjtGeom values
 
 
-def tool_radii(geom_type, geom_size):
-    """Per geom: (kind, radius) of its patch law. Curved (:data:`CURVED`, the radius of
-    curvature ``R``): sphere ``size[0]``, capsule ``size[0]`` (as a sphere), ellipsoid the mean
-    semi-axis; flat (:data:`FLAT`, the footprint radius): cylinder ``size[0]``, box the
-    equal-area disc of its smallest face.
+#: A cylinder presses with its flat end (a punch) when its axis is within this angle (deg) of
+#: the push, else with its side (curved, of its radius).
+END_ON_ANGLE = 45.0
+
+
+def contact_laws(kinds, sizes, mats, directions):
+    """Per contact row: (kind, radius) of its patch law, from its geom and the direction it
+    pushes the tissue, ``directions (c, 3)`` (the geom's frame ``mats (c, 3, 3)``, organ frame
+    like the directions). Curved (:data:`CURVED`, the radius of curvature): a sphere's radius,
+    a capsule's (as a sphere also along its side), an ellipsoid's mean semi-axis, a cylinder's
+    radius when it presses with its side. Flat (:data:`FLAT`, the footprint's equal-area
+    radius): a box's face across the push (the face whose normal is nearest the push: a jaw
+    pressing with its 20 x 4 mm side is a 5 mm punch, with its 4 x 1.5 mm tip a 1.4 mm one),
+    a cylinder's end when its axis is within :data:`END_ON_ANGLE` of the push.
 
     Parameters
     ----------
-    geom_type : (g,) int
-        MuJoCo geom types.
-    geom_size : (g, 3) float
+    kinds : (c,) int
+        MuJoCo geom types of the rows' geoms.
+    sizes : (c, 3) float
+    mats : (c, 3, 3) float
+    directions : (c, 3) float
 
     Returns
     -------
-    kind : (g,) int
-    radius : (g,) float (m)
+    kind : (c,) int
+    radius : (c,) float (m)
     """
-    t = np.asarray(geom_type, dtype=np.int64)
-    s = np.asarray(geom_size, dtype=float).reshape(-1, 3)
+    t = np.asarray(kinds, dtype=np.int64)
+    s = np.asarray(sizes, dtype=float).reshape(-1, 3)
     kind = np.full(len(t), CURVED, np.int64)
     radius = s[:, 0].copy()
     ell = t == _ELLIPSOID
     radius[ell] = s[ell].mean(axis=1)
-    kind[(t == _CYLINDER) | (t == _BOX)] = FLAT
-    box = t == _BOX
-    if box.any():
-        sb = np.sort(s[box], axis=1)
-        radius[box] = np.sqrt(4.0 * sb[:, 0] * sb[:, 1] / np.pi)
-    if np.any(~(radius > 0)):
-        raise ValueError(f"geom sizes must be > 0; got {s!r}")
+    local = np.abs(np.einsum("cji,cj->ci", np.asarray(mats, dtype=float).reshape(-1, 3, 3),
+                             np.asarray(directions, dtype=float).reshape(-1, 3)))
+    cyl = (t == _CYLINDER) & (local[:, 2] >= np.cos(np.radians(END_ON_ANGLE)))
+    kind[cyl] = FLAT
+    box = np.flatnonzero(t == _BOX)
+    if box.size:
+        axis = np.argmax(local[box], axis=1)                  # the face across the push
+        other = (np.arange(3)[None, :] != axis[:, None])
+        half = s[box][other].reshape(-1, 2)
+        kind[box] = FLAT
+        radius[box] = np.sqrt(4.0 * half[:, 0] * half[:, 1] / np.pi)
     return kind, radius
 
 

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["layer_coefficients", "corrected_hertz", "corrected_punch", "block_organ",
+__all__ = ["layer_coefficients", "corrected_hertz", "corrected_punch", "corrected_rectangle",
+           "block_organ",
            "dome", "sphere_geoms", "punch_geoms", "press_tool", "press_sphere", "BLOCK_SIZE"]
 
 #: The block's size (m): 12 x 12 cm, 6 cm thick (the layer thickness ``h``).
@@ -48,6 +49,23 @@ def corrected_punch(E, nu, a, d, h):
     """Force (N) of a rigid flat punch of radius ``a`` pressed ``d`` (m) into the layer."""
     a0, _ = layer_coefficients(nu)
     return 2.0 * a * E / (1.0 - nu**2) * np.asarray(d) / (1.0 + 2.0 * a0 / np.pi * a / h)
+
+
+def corrected_rectangle(E, nu, half_length, half_width, d, h):
+    """Force (N) of a rigid rectangular punch (half sides ``half_length >= half_width``, m)
+    pressed ``d`` into the layer: Dobry and Gazetas' fit for the rectangle's vertical stiffness
+    on a half-space (J. Geotech. Eng. 112, 1986; ``K = 2 G L / (1 - nu) (0.73 + 1.54 chi^0.75)``,
+    ``chi = A / (4 L^2)``, within a few percent of the exact solutions; a square is 1.006 times
+    the equal-area disc, a 5:1 rectangle 1.18 times), with the layer's far-field correction of
+    the equal-area disc (:func:`corrected_punch`)."""
+    L, B = max(half_length, half_width), min(half_length, half_width)
+    area = 4.0 * L * B
+    chi = area / (4.0 * L * L)
+    G = E / (2.0 * (1.0 + nu))
+    a = np.sqrt(area / np.pi)
+    a0, _ = layer_coefficients(nu)
+    stiffness = 2.0 * G * L / (1.0 - nu) * (0.73 + 1.54 * chi**0.75)
+    return stiffness * np.asarray(d) / (1.0 + 2.0 * a0 / np.pi * a / h)
 
 
 def block_organ(n, nu, E=100e3, mask_scale=None, size=BLOCK_SIZE):
