@@ -281,6 +281,11 @@ class OrganCoupling:
         self._geom_kind = np.asarray(model.geom_type[self._geoms], dtype=np.int64)
         self._geom_size = np.asarray(model.geom_size[self._geoms], dtype=float).reshape(-1, 3)
         self._body_slot = np.unique(self._geom_body, return_inverse=True)[1].astype(np.int64)
+        # the laws of geoms whose law does not depend on the push (curved ones), once
+        self._static_law = patch.contact_laws(self._geom_kind, self._geom_size,
+                                              np.tile(np.eye(3), (len(self._geoms), 1, 1)),
+                                              np.tile([0.0, 0.0, 1.0], (len(self._geoms), 1)))
+        self._pushed_law = np.isin(self._geom_kind, patch.ORIENTED)
 
         edge_max = float(np.max(np.linalg.norm(cv[cf] - cv[np.roll(cf, 1, axis=1)], axis=2)))
         self.detector = ContactDetector(
@@ -655,14 +660,30 @@ class OrganCoupling:
         if (not self.stats["matrix_reused"] or self._patch_pairs is None
                 or self._patch_pairs.r.shape[0] != nc):
             self._patch_pairs = self._patch.prepare(pts, e[:nc])
-        kind, tool = patch.contact_laws(self._geom_kind[cgeom], self._geom_size[cgeom],
-                                        self.detector.geom_frames()[cgeom], e[:nc])
+        kind, tool = self._static_law[0][cgeom], self._static_law[1][cgeom]
+        oriented = np.flatnonzero(self._pushed_law[cgeom])
+        if oriented.size:                    # boxes and cylinders: the face across the push
+            g = cgeom[oriented]
+            kind[oriented], tool[oriented] = patch.contact_laws(
+                self._geom_kind[g], self._geom_size[g], self.detector.geom_frames()[g],
+                e[oriented])
         group = 2 * self._body_slot[cgeom] + kind
         a = self._patch_radius[pts]
         new = ~(a > 0)
-        if new.any():                        # points entering contact: from their depths
-            pressed = np.bincount(group, rhs[:nc] > 0, minlength=2 * len(self._geoms))
-            a = np.where(new, self._patch.initial_radius(kind, tool, rhs[:nc], pressed[group]), a)
+        fresh = False                        # a patch with no point in contact at the last step
+        if new.any():
+            # points joining a patch in contact take its radius; a new patch's, from the depths
+            groups = 2 * len(self._geoms)
+            held = np.zeros(groups)
+            np.maximum.at(held, group, a)
+            joining = new & (held[group] > 0)
+            a = np.where(joining, held[group], a)
+            entering = new & ~joining
+            if entering.any():
+                fresh = True
+                pressed = np.bincount(group, rhs[:nc] > 0, minlength=groups)
+                a = np.where(entering, self._patch.initial_radius(kind, tool, rhs[:nc],
+                                                                  pressed[group]), a)
             a = np.maximum(a, self._patch.min_radius)
         history = np.zeros((3, 2 * len(self._geoms)))
         iters = 0
@@ -675,7 +696,7 @@ class OrganCoupling:
             # the whole force of the body's curved geoms) and contact counts (a flat one's);
             # a ~ F^(1/3): a relative change of FORCE_RTOL / 3 in a is FORCE_RTOL in F
             a, change = self._patch.next_radii(z[:nc], group, kind, tool, a, history, k)
-            if change <= (patch.FORCE_RTOL / 3 if new.any() else patch.LAG_RTOL):
+            if change <= (patch.FORCE_RTOL / 3 if fresh else patch.LAG_RTOL):
                 break
         self.stats["patch_iterations"] = k + 1
         self._forget_patches()

@@ -93,7 +93,7 @@ from mjbem.bem import halfspace as hs
 from mjbem.plugin import patch_kernels
 from mjbem.constants import TINY
 
-__all__ = ["PatchCorrection", "contact_laws", "END_ON_ANGLE", "hat_row", "hat_table",
+__all__ = ["PatchCorrection", "contact_laws", "ORIENTED", "END_ON_ANGLE", "hat_row", "hat_table",
            "cached_hat_table", "CUTOFF", "TAPER_START",
            "MAX_ITERATIONS", "FORCE_RTOL", "LAG_RTOL", "MIN_RADIUS_FRACTION", "CURVED", "FLAT"]
 
@@ -105,7 +105,8 @@ TAPER_START = 1.5
 MAX_ITERATIONS = 8
 #: They stop when the forces change by less than this, relative to the largest.
 FORCE_RTOL = 1.0e-4
-#: ... or, for patches that were in contact at the last step, when the radii change by less
+#: ... or, for patches that were in contact at the last step (a point joining one takes its
+#: radius), when the radii change by less
 #: than this (relative): the step keeps its forces and the next step starts from the new radii,
 #: so a moving press runs one solve a step and the fixed point converges over the steps
 #: (a held press to FORCE_RTOL within a few steps; the radius lags a moving press by about one
@@ -119,6 +120,9 @@ CURVED, FLAT = 0, 1
 
 _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX = 2, 3, 4, 5, 6   # mujoco.mjtGeom values
 
+
+#: The geom types whose patch law depends on the way they push (:func:`contact_laws`).
+ORIENTED = (5, 6)                  # cylinder, box
 
 #: A cylinder presses with its flat end (a punch) when its axis is within this angle (deg) of
 #: the push, else with its side (curved, of its radius).
@@ -153,18 +157,25 @@ def contact_laws(kinds, sizes, mats, directions):
     kind = np.full(len(t), CURVED, np.int64)
     radius = s[:, 0].copy()
     ell = t == _ELLIPSOID
-    radius[ell] = s[ell].mean(axis=1)
-    local = np.abs(np.einsum("cji,cj->ci", np.asarray(mats, dtype=float).reshape(-1, 3, 3),
-                             np.asarray(directions, dtype=float).reshape(-1, 3)))
-    cyl = (t == _CYLINDER) & (local[:, 2] >= np.cos(np.radians(END_ON_ANGLE)))
-    kind[cyl] = FLAT
-    box = np.flatnonzero(t == _BOX)
-    if box.size:
+    if ell.any():
+        radius[ell] = s[ell].mean(axis=1)
+    flat = np.flatnonzero((t == _CYLINDER) | (t == _BOX))
+    if not flat.size:
+        return kind, radius
+    # the push in the geom's frame, |R^T e|, for the flat-capable rows only
+    R = np.asarray(mats, dtype=float).reshape(-1, 3, 3)[flat]
+    e = np.asarray(directions, dtype=float).reshape(-1, 3)[flat]
+    local = np.abs(np.matmul(e[:, None, :], R)[:, 0, :])
+    cyl = t[flat] == _CYLINDER
+    end_on = cyl & (local[:, 2] >= np.cos(np.radians(END_ON_ANGLE)))
+    kind[flat[end_on]] = FLAT
+    box = ~cyl
+    if box.any():
         axis = np.argmax(local[box], axis=1)                  # the face across the push
-        other = (np.arange(3)[None, :] != axis[:, None])
-        half = s[box][other].reshape(-1, 2)
-        kind[box] = FLAT
-        radius[box] = np.sqrt(4.0 * half[:, 0] * half[:, 1] / np.pi)
+        other = np.arange(3)[None, :] != axis[:, None]
+        half = s[flat[box]][other].reshape(-1, 2)
+        kind[flat[box]] = FLAT
+        radius[flat[box]] = np.sqrt(4.0 * half[:, 0] * half[:, 1] / np.pi)
     return kind, radius
 
 
