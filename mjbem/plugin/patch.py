@@ -52,11 +52,15 @@ Patch radius
   on the shaft's few points made the force jump by half when the shaft first touched) and
   ``R_g`` its radius
   (sphere: ``size[0]``; capsule: its radius, treated as a sphere of that radius also when it
-  lies along its side, where the true contact is a line; ellipsoid: the mean of its
-  semi-axes). The organ's own curvature is neglected (``1/R_eff = 1/R``). Because ``a``
-  depends on the force, the coupling iterates within the step (solve, update ``a``, re-solve;
-  the fixed point contracts at ``<= 1/3``, :data:`MAX_ITERATIONS`, :data:`FORCE_RTOL`); a new
-  contact starts from ``sqrt(R d)``, a held one from the last step's radius (one iteration).
+  lies along its side, where the true contact is a line; a cylinder pressing with its side,
+  likewise; ellipsoid: the mean of its semi-axes; :func:`contact_laws`). The organ's own
+  curvature is neglected (``1/R_eff = 1/R``). Because ``a`` depends on the force, the coupling
+  iterates within the step (solve, update ``a``, re-solve; the fixed point contracts at
+  ``<= 1/3``, :data:`MAX_ITERATIONS`, :data:`FORCE_RTOL`); a new patch starts from
+  ``sqrt(R d)``, a point joining a patch in contact takes its radius, and a patch in contact
+  starts from the last step's radius and keeps the step's forces once it moves by less than
+  :data:`LAG_RTOL` (one solve a step while a press moves; the fixed point converges over the
+  steps).
   With ``patch_j(0) = 3 / (4 a)`` a point alone obeys Hertz's law ``F = 4/3 E* sqrt(R)
   d^1.5`` on top of the body's smooth compliance. Every point of the geom carries a share of
   one Hertz patch of the tool's size, centred on itself: when a wide patch covers several
@@ -65,9 +69,10 @@ Patch radius
   on the block whenever a patch covered several points, and a 7 % spread over resolutions,
   against under 2.5 % and 0.5 % with the geom's force. (A geom touching the organ in two
   separate places shares one radius: not yet split into connected patches.)
-- flat tools (box, cylinder): Boussinesq's rigid punch with the geom's footprint (cylinder:
-  its radius; box: the equal-area disc of its smallest face) split evenly between the points
-  it presses: radius ``a_f / sqrt(N)`` for ``N`` of its points in contact, force-independent.
+- flat tools: Boussinesq's rigid punch with the geom's footprint (a cylinder pressing with
+  its end: its radius; a box: the equal-area disc of its face across the push; the smallest
+  face instead made a jaw pressing with its 20 x 4 mm side 0.56 of the rectangle's force)
+  split evenly between the points it presses: radius ``a_f / sqrt(N)`` for ``N`` of its points in contact, force-independent.
   A jaw narrower than a coarse face presses one point, one punch of its own size; a wide punch
   is tiled by small ones, all pushed to the same depth, whose mutual (point-load) terms put the
   force on the outer ones as the rigid punch's edge does. On the block below with a 2 mm and a
