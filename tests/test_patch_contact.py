@@ -151,24 +151,22 @@ def test_patch_is_the_default_and_the_mask_a_choice(blocks):
         entry("; contact=patch; mask_scale=0.02")
 
 
-def test_vectorized_hat_row_is_the_half_space_hat(blocks):
+def test_compiled_hat_table_is_the_half_space_hat(blocks):
+    """The hat table the runtime reads (:func:`mjbem.plugin.patch.hat_table`, compiled) holds
+    :func:`mjbem.bem.halfspace.hat_normal` (the same quadrature, to round-off) for the vertices
+    within its reach."""
     from mjbem.bem.halfspace import hat_normal
-    from mjbem.plugin.patch import _stars, hat_row
+    from mjbem.plugin.patch import hat_table
 
     organ = blocks(600)
     v = np.asarray(organ.surfaces.coarse.vertices)
     f = np.asarray(organ.surfaces.coarse.faces)
     k = int(np.argmax(v[:, 2] - np.abs(v[:, 0]) - np.abs(v[:, 1])))
     near = np.flatnonzero(np.linalg.norm(v - v[k], axis=1) < 0.03)
-    row = hat_row(v, f, _stars(f, len(v))[k], k, v[near])
-    expected = [hat_normal(v, f, k, v[m]) for m in near[:12]]
-    assert row[:12] == pytest.approx(expected, rel=1e-12)
-    # the compiled table (what the runtime reads) holds the same row
-    from mjbem.plugin.patch import hat_table
-
     indptr, indices, values = hat_table(v, f, np.array([k]), 0.03)
     assert np.array_equal(indices[indptr[k]:indptr[k + 1]], near)
-    np.testing.assert_allclose(values[indptr[k]:indptr[k + 1]], row, rtol=1e-12, atol=0)
+    expected = [hat_normal(v, f, k, v[m]) for m in near[:12]]
+    np.testing.assert_allclose(values[indptr[k]:indptr[k] + 12], expected, rtol=1e-12, atol=0)
 
 
 def test_compiled_correction_is_the_formula(blocks):

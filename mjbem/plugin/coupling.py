@@ -281,10 +281,8 @@ class OrganCoupling:
         self._geom_kind = np.asarray(model.geom_type[self._geoms], dtype=np.int64)
         self._geom_size = np.asarray(model.geom_size[self._geoms], dtype=float).reshape(-1, 3)
         self._body_slot = np.unique(self._geom_body, return_inverse=True)[1].astype(np.int64)
-        # the laws of geoms whose law does not depend on the push (curved ones), once
-        self._static_law = patch.contact_laws(self._geom_kind, self._geom_size,
-                                              np.tile(np.eye(3), (len(self._geoms), 1, 1)),
-                                              np.tile([0.0, 0.0, 1.0], (len(self._geoms), 1)))
+        # the laws that do not depend on the push, once; boxes and cylinders per contact
+        self._static_law = patch.static_laws(self._geom_kind, self._geom_size)
         self._pushed_law = np.isin(self._geom_kind, patch.ORIENTED)
 
         edge_max = float(np.max(np.linalg.norm(cv[cf] - cv[np.roll(cf, 1, axis=1)], axis=2)))
@@ -648,7 +646,9 @@ class OrganCoupling:
         patch radius of each geom's points from its patch's force (the body's curved geoms
         together), re-solve, until the forces change by less than
         :data:`~mjbem.plugin.patch.FORCE_RTOL` (at most
-        :data:`~mjbem.plugin.patch.MAX_ITERATIONS`). Grasped (bilateral) rows keep the
+        :data:`~mjbem.plugin.patch.MAX_ITERATIONS`), or, when every patch was in contact at the
+        last step, until the radii change by less than :data:`~mjbem.plugin.patch.LAG_RTOL`
+        (the fixed point then converges over the steps). Grasped (bilateral) rows keep the
         coarse operator. Returns what :func:`solve_contacts` returns (iterations summed)."""
         A0 = self._constraint_matrix(point, e)
         nc = len(cgeom)

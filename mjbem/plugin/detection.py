@@ -35,8 +35,8 @@ import numpy as np
 from mjbem.plugin import kernels
 from mjbem.plugin.geometry import half_extents
 
-__all__ = ["ToolShapes", "CONTACT_MARGIN", "CLEAR_MARGIN", "ONSET_TOLERANCE", "MAX_INDENTATION", "Contacts",
-           "RestGrid", "ContactDetector"]
+__all__ = ["ToolShapes", "CONTACT_MARGIN", "CLEAR_MARGIN", "ONSET_TOLERANCE", "MAX_INDENTATION",
+           "Contacts", "RestGrid", "ContactDetector"]
 
 #: Points within this distance (m) of an instrument geom's bounding sphere are candidates, and a
 #: candidate whose instrument surface lies less than this above it enters the complementarity
@@ -273,7 +273,7 @@ class ContactDetector:
         """The geoms pressing the organ this step, for the render mesh (:class:`ToolShapes`, a
         copy: a renderer on another thread may use it while the next steps run)."""
         pts = self.in_contact
-        geoms, kinds, sizes, halves, _ = self._geom_table
+        _, kinds, sizes, halves, _ = self._geom_table
         gpos, gmat = self._last_pose              # this step's poses (detect swapped them)
         pressing = np.unique(self.direction_geom[pts]) if pts.size else _EMPTY_INT
         push = np.zeros((len(pressing), 3))

@@ -464,9 +464,10 @@ def detect(geom_table, poses, frame, history, targets, grid, points, state, surf
             if not (lo - un < margin or was):
                 continue
             # a new point of a touching flat geom already beyond the geom's far side along its
-            # line (the geom lies behind it: its direction fell back to the rest normal with
-            # the target inside a thin jaw, and the line asked for a push of 4.5 mm back
-            # through the jaw, 1.2 N in one step): not a contact from this side. A kept point
+            # line (the geom lies behind it: a line from a rest position that the tissue's
+            # displacement has carried past a thin jaw asks for a push back through the jaw;
+            # measured before the rule above took the case that showed it: 4.5 mm, 1.2 N in
+            # one step): not a contact from this side. A kept point
             # stays (no tunnelling); a geom's first contact keeps them all for the onset test;
             # curved geoms keep them (a probe teleported 10 cm into the liver is flagged as
             # overdriven through such points of its shaft, instead of sitting inside silently)

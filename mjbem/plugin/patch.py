@@ -72,7 +72,8 @@ Patch radius
 - flat tools: Boussinesq's rigid punch with the geom's footprint (a cylinder pressing with
   its end: its radius; a box: the equal-area disc of its face across the push; the smallest
   face instead made a jaw pressing with its 20 x 4 mm side 0.56 of the rectangle's force)
-  split evenly between the points it presses: radius ``a_f / sqrt(N)`` for ``N`` of its points in contact, force-independent.
+  split evenly between the points it presses: radius ``a_f / sqrt(N)`` for ``N`` of its
+  points in contact, force-independent.
   A jaw narrower than a coarse face presses one point, one punch of its own size; a wide punch
   is tiled by small ones, all pushed to the same depth, whose mutual (point-load) terms put the
   force on the outer ones as the rigid punch's edge does. On the block below with a 2 mm and a
@@ -98,9 +99,9 @@ from mjbem.bem import halfspace as hs
 from mjbem.plugin import patch_kernels
 from mjbem.constants import TINY
 
-__all__ = ["PatchCorrection", "contact_laws", "ORIENTED", "END_ON_ANGLE", "hat_row", "hat_table",
-           "cached_hat_table", "CUTOFF", "TAPER_START",
-           "MAX_ITERATIONS", "FORCE_RTOL", "LAG_RTOL", "MIN_RADIUS_FRACTION", "CURVED", "FLAT"]
+__all__ = ["PatchCorrection", "static_laws", "contact_laws", "ORIENTED", "END_ON_ANGLE",
+           "hat_table", "cached_hat_table", "CUTOFF", "TAPER_START", "MAX_ITERATIONS",
+           "FORCE_RTOL", "LAG_RTOL", "MIN_RADIUS_FRACTION", "CURVED", "FLAT"]
 
 #: The correction is exactly zero beyond this many coarse edge lengths.
 CUTOFF = 2.5
@@ -111,11 +112,10 @@ MAX_ITERATIONS = 8
 #: They stop when the forces change by less than this, relative to the largest.
 FORCE_RTOL = 1.0e-4
 #: ... or, for patches that were in contact at the last step (a point joining one takes its
-#: radius), when the radii change by less
-#: than this (relative): the step keeps its forces and the next step starts from the new radii,
-#: so a moving press runs one solve a step and the fixed point converges over the steps
-#: (a held press to FORCE_RTOL within a few steps; the radius lags a moving press by about one
-#: step's change, 0.1-0.3 % of the force).
+#: radius), when the radii change by less than this (relative): the step keeps its forces and
+#: the next step starts from the new radii, so a moving press runs one solve a step and the
+#: fixed point converges over the steps (a held press to FORCE_RTOL within a few steps; the
+#: radius lags a moving press by about one step's change, 0.1-0.3 % of the force).
 LAG_RTOL = 3.0e-3
 #: Patch radii are at least this fraction of the coarse edge length.
 MIN_RADIUS_FRACTION = 0.02
@@ -127,22 +127,36 @@ _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX = 2, 3, 4, 5, 6   # mujoco.mjtGeo
 
 
 #: The geom types whose patch law depends on the way they push (:func:`contact_laws`).
-ORIENTED = (5, 6)                  # cylinder, box
+ORIENTED = (_CYLINDER, _BOX)
 
 #: A cylinder presses with its flat end (a punch) when its axis is within this angle (deg) of
 #: the push, else with its side (curved, of its radius).
 END_ON_ANGLE = 45.0
 
 
+def static_laws(kinds, sizes):
+    """Per geom: (kind, radius) of its patch law where it does not depend on the push: curved
+    (:data:`CURVED`, the radius of curvature) for all, a sphere's radius, a capsule's (as a
+    sphere also along its side), an ellipsoid's mean semi-axis, a cylinder's radius (its side).
+    The geoms of :data:`ORIENTED` types take :func:`contact_laws` per contact instead."""
+    t = np.asarray(kinds, dtype=np.int64)
+    s = np.asarray(sizes, dtype=float).reshape(-1, 3)
+    radius = s[:, 0].copy()
+    ell = t == _ELLIPSOID
+    if ell.any():
+        radius[ell] = s[ell].mean(axis=1)
+    return np.full(len(t), CURVED, np.int64), radius
+
+
 def contact_laws(kinds, sizes, mats, directions):
     """Per contact row: (kind, radius) of its patch law, from its geom and the direction it
     pushes the tissue, ``directions (c, 3)`` (the geom's frame ``mats (c, 3, 3)``, organ frame
-    like the directions). Curved (:data:`CURVED`, the radius of curvature): a sphere's radius,
-    a capsule's (as a sphere also along its side), an ellipsoid's mean semi-axis, a cylinder's
-    radius when it presses with its side. Flat (:data:`FLAT`, the footprint's equal-area
-    radius): a box's face across the push (the face whose normal is nearest the push: a jaw
-    pressing with its 20 x 4 mm side is a 5 mm punch, with its 4 x 1.5 mm tip a 1.4 mm one),
-    a cylinder's end when its axis is within :data:`END_ON_ANGLE` of the push.
+    like the directions). Curved (:data:`CURVED`, the radius of curvature): as
+    :func:`static_laws`, and a cylinder pressing with its side. Flat (:data:`FLAT`, the
+    footprint's equal-area radius): a box's face across the push (the face whose normal is
+    nearest the push: a jaw pressing with its 20 x 4 mm side is a 5 mm punch, with its
+    4 x 1.5 mm tip a 1.4 mm one), a cylinder's end when its axis is within
+    :data:`END_ON_ANGLE` of the push.
 
     Parameters
     ----------
@@ -159,12 +173,8 @@ def contact_laws(kinds, sizes, mats, directions):
     """
     t = np.asarray(kinds, dtype=np.int64)
     s = np.asarray(sizes, dtype=float).reshape(-1, 3)
-    kind = np.full(len(t), CURVED, np.int64)
-    radius = s[:, 0].copy()
-    ell = t == _ELLIPSOID
-    if ell.any():
-        radius[ell] = s[ell].mean(axis=1)
-    flat = np.flatnonzero((t == _CYLINDER) | (t == _BOX))
+    kind, radius = static_laws(t, s)
+    flat = np.flatnonzero(np.isin(t, ORIENTED))
     if not flat.size:
         return kind, radius
     # the push in the geom's frame, |R^T e|, for the flat-capable rows only
@@ -231,15 +241,9 @@ class PatchCorrection:
 
     # ------------------------------------------------------------------------------------------
 
-    def hat(self, k: int, m: int) -> float:
-        """``H(k, x_m)``: ``E* u_z / F`` (1/m) at vertex ``m`` of the hat traction of a unit
-        nodal force at vertex ``k``, on a half-space (the table's value; 0 beyond
-        :attr:`reach` or for a vertex no contact point loads)."""
-        return float(patch_kernels.hat_at(*self.table, int(k), int(m)))
-
     def initial_radius(self, kind, tool, depth, sharing=None):
         """Patch radii for points entering contact: ``sqrt(R d)`` (curved), the punch's
-        (flat, its footprint split between ``sharing`` points as in :meth:`radius`)."""
+        (flat, its footprint split between ``sharing`` points as in :meth:`next_radii`)."""
         kind, tool, depth = np.asarray(kind), np.asarray(tool, float), np.asarray(depth, float)
         share = 1.0 if sharing is None else np.sqrt(np.maximum(np.asarray(sharing, float), 1.0))
         return np.where(kind == CURVED, np.sqrt(tool * np.maximum(depth, 0.0)), tool / share)
@@ -290,8 +294,8 @@ def hat_table(vertices, faces, loaded, reach):
     """``H(k, x_m)`` (:func:`mjbem.bem.halfspace.hat_normal`, 1/m) for every vertex ``k`` of
     ``loaded`` and every vertex ``m`` within ``reach`` (m) of it, as CSR rows over all
     vertices (the rows of vertices not in ``loaded`` empty; each row's columns sorted).
-    Compiled (:func:`mjbem.plugin.patch_kernels.hat_rows`, the quadrature of :func:`hat_row`):
-    about 0.3 s for the liver's 1200 vertices.
+    Compiled (:func:`mjbem.plugin.patch_kernels.hat_rows`, the quadrature of
+    :func:`mjbem.bem.halfspace.hat_normal`): under a second for the liver's 1200 vertices.
 
     Returns
     -------
@@ -348,55 +352,9 @@ def cached_hat_table(vertices, faces, loaded, reach, cache=True):
     return table
 
 
-def _stars(faces, n):
-    """Per vertex, its faces (a list of arrays)."""
-    order = np.argsort(faces.ravel(), kind="stable")
-    counts = np.bincount(faces.ravel(), minlength=n)
-    return np.split(order // 3, np.cumsum(counts)[:-1])
-
-
 _GAUSS = np.polynomial.legendre.leggauss(8)
 _GX = 0.5 * (_GAUSS[0] + 1.0)
 _GW = 0.5 * _GAUSS[1]
-_U, _V = np.meshgrid(_GX, _GX, indexing="ij")
-_W = np.outer(_GW, _GW)
-
-
-def hat_row(vertices, faces, star, vertex: int, x) -> np.ndarray:
-    """:func:`mjbem.bem.halfspace.hat_normal` of ``vertex`` at many points ``x (m, 3)`` at once
-    (the same quadrature: each star triangle cut into three at ``x``'s projection, 8 x 8 Duffy
-    points each), ``star`` the vertex's faces. Returns ``(m,)`` (1/m)."""
-    v = np.asarray(vertices, dtype=float)
-    x = np.asarray(x, dtype=float).reshape(-1, 3)
-    integral = np.zeros(len(x))
-    area = 0.0
-    u = _U[None]
-    for face in star:
-        fv = faces[face]
-        tri = v[fv]
-        corner = int(np.flatnonzero(fv == vertex)[0])
-        p0, p1, p2 = tri
-        nrm = np.cross(p1 - p0, p2 - p0)
-        twice = np.linalg.norm(nrm)
-        nrm = nrm / max(twice, TINY)
-        area += twice / 6.0
-        h = (x - p0) @ nrm                                            # (m,)
-        apex = x - h[:, None] * nrm
-        ha, hb = tri[(corner + 1) % 3], tri[(corner + 2) % 3]
-        hcross = np.cross(nrm, hb - ha)            # phi(xi) = hcross . (xi - ha) / twice
-        for b, c in ((p1, p2), (p2, p0), (p0, p1)):
-            signed = np.cross(b - apex, c - apex) @ nrm                # (m,)
-            ok = np.abs(signed) > 1e-14 * twice
-            d = (b - apex)[:, None, None, :] + _V[None, :, :, None] * (c - b)   # (m, 8, 8, 3)
-            dd = np.einsum("mijk,mijk->mij", d, d)
-            dist = np.sqrt(u * u * dd + (h * h)[:, None, None])
-            xi_a = (apex - ha)[:, None, None, :] + u[..., None] * d
-            phi = (xi_a @ hcross) / twice
-            with np.errstate(invalid="ignore", divide="ignore"):
-                integrand = np.where(dist > TINY, phi * u * signed[:, None, None] / dist,
-                                     phi * np.abs(signed)[:, None, None] / np.maximum(np.sqrt(dd), TINY))
-            integral += np.where(ok, np.einsum("ij,mij->m", _W, integrand), 0.0)
-    return integral / (np.pi * area)
 
 
 class _Pairs:

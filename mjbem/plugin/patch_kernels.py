@@ -181,8 +181,8 @@ def hat_rows(vertices, faces, star_ptr, star_faces, loaded, near_ptr, near_idx, 
     """The hat table's values: for each vertex ``k = loaded[r]`` and each vertex
     ``m = near_idx[near_ptr[r]:near_ptr[r + 1]]``, ``H(k, x_m)`` (1/m), the half-space
     displacement ``E* u_z / F`` at ``x_m`` of the hat traction of a unit nodal force at ``k``
-    (:func:`mjbem.bem.halfspace.hat_normal`, the same quadrature as
-    :func:`mjbem.plugin.patch.hat_row`: each of ``k``'s star triangles cut into three at the
+    (:func:`mjbem.bem.halfspace.hat_normal`, the same quadrature: each of ``k``'s star
+    triangles cut into three at the
     target's projection, ``len(gx)^2`` Duffy points each, ``gx, gw`` the Gauss points on
     [0, 1]). ``star_faces[star_ptr[k]:star_ptr[k + 1]]``: the faces around ``k``."""
     out = np.zeros(near_idx.shape[0])
