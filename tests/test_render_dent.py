@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from mjbem.plugin.scene import load_scene
+from mjbem.reference.contact import dome
 from mjbem.models import MODELS_DIR
 
 DEPTH = 0.002
@@ -24,9 +25,7 @@ def pressed():
     model, data, plugin = load_scene(MODELS_DIR / "scenes" / "liver.xml")
     h = plugin.organs["liver"]
     cp = h.coupling
-    rest_world = cp.to_world(cp.points.rest)
-    top = np.flatnonzero(rest_world[:, 0] < -0.03)
-    site = rest_world[top[np.argmax(rest_world[top, 2])]]
+    site = cp.to_world(dome(cp.points.rest)[None])[0]
     probe = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "probe")
     mocap = int(model.body_mocapid[probe])
     assert mocap >= 0, "the scene's probe is a mocap body"

@@ -16,6 +16,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 __all__ = ["layer_coefficients", "corrected_hertz", "corrected_punch", "corrected_rectangle",
@@ -113,7 +115,7 @@ def press_tool(organ, geoms, depths, bottom, site=None, steps=60, hold=10, organ
 
     xml = body_scene("probe", geoms, mocap=True, option="", world=['<light pos="0 0 1"/>'])
     xml = xml.format(dt=0.002, x=0, y=0, z=0.3)
-    if isinstance(organ, str) or hasattr(organ, "joinpath"):
+    if isinstance(organ, (str, os.PathLike)):
         xml = xml.replace('data="pos=0 0 0"', f'data="model={organ}; pos=0 0 0{organ_keys}"')
         model, data, plugin = load_scene(mujoco.MjSpec.from_string(xml))
     else:
