@@ -74,7 +74,7 @@ def _signatures() -> list:
         T.Tuple((b1, f8_2, f8_3, f8_2, f8_3)),                       # history
         T.Tuple((fixed_2, b1, f8_1)),                                # targets
         T.Tuple((f8_2, f8_1, f8, i8_1, i8_1, i8_1)),                 # grid
-        T.Tuple((array(i4, 1), i8_1, i8_2, f8_2, f8_2, f8_2, b1_1)),  # points
+        T.Tuple((array(i4, 1), i8_1, i8_2, f8_2, f8_2, f8_2, b1_1, f8_2)),  # points
         T.Tuple((f8_2, i8_1, i8_1, b1_1, b1_1, b1_1, b1_1, f8_2)),   # state
         T.Tuple((f8_2, i8_2)),                                       # surface
         T.Tuple((i8_1,) * 6 + (f8_1, f8_1, f8_2, i8_1)),             # scratch

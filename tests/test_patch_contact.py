@@ -206,3 +206,64 @@ def test_compiled_correction_is_the_formula(blocks):
             expected[a, b] = s / pc.e_star * (float(law(r, radius[b])) - coarse) * taper
     assert abs(expected[0, 1]) > 1e-3 * abs(expected[0, 0])        # the pair is in the taper
     np.testing.assert_allclose(dA, expected, rtol=1e-10, atol=1e-12 * np.abs(expected).max())
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="the patch is centred on contact points: a sphere whose "
+                   "axis passes between them feels 0.27-1.22 of the corrected Hertz force on the "
+                   "block (600-2400 vertices, sites 0-2.6 mm off a point, d 0.5-3 mm); issue 11")
+def test_sphere_force_does_not_depend_on_where_between_the_points_it_presses():
+    # A 10 mm sphere pressed at three sites of the block's top (one on a contact point, two
+    # between points) at 600 and 2400 coarse vertices: the force is the tool's and the
+    # tissue's, not the mesh's; within 8 % of the corrected Hertz law (issue 11's target).
+    E, nu, R, h = 1.0, 0.48, 0.01, ref.BLOCK_SIZE[2]
+    depths = [0.0005, 0.001, 0.003]
+    for n in (600, 2400):
+        organ = ref.block_organ(n, nu, E)
+        for off in ((0.0, 0.0), (0.0011, 0.0007), (0.0023, -0.0012)):
+            forces, _ = ref.press_sphere(
+                organ, R, depths, site=lambda rest: np.array([off[0], off[1], rest[:, 2].max()]))
+            ratio = forces / ref.corrected_hertz(E, nu, R, np.asarray(depths), h)
+            assert np.all(np.abs(ratio - 1.0) < 0.08), (n, off, ratio)
+
+
+def test_contact_points_lie_on_the_true_surface():
+    # The liver's contact points sit on its fine surface (ContactPoints.onto), not on the coarse
+    # chords (its vertices 0.14 mm outside, its centroids inside); at rest each point's
+    # current position is its rest position (the offset of the corners' blend carried along).
+    from mjbem.models import MODELS_DIR
+    from mjbem.plugin.scene import load_scene
+    from mjbem.surfaces.projector import Projector
+
+    _, _, plugin = load_scene(MODELS_DIR / "scenes" / "liver.xml")
+    cp = plugin.organs["liver"].coupling
+    fine = cp.organ.surfaces.fine
+    projector = Projector(np.asarray(fine.vertices), np.asarray(fine.faces))
+    rest = cp.points.rest
+    off = np.linalg.norm(projector.closest(rest)[0] - rest, axis=1)
+    assert np.mean(off < 1e-9) > 0.999, np.sort(off)[-10:]   # all but a fold's few
+    coarse = np.asarray(cp.organ.surfaces.coarse.vertices)
+    assert np.linalg.norm(projector.closest(coarse)[0] - coarse, axis=1).max() > 1e-4
+    assert np.allclose(cp.point_targets(), rest, rtol=0, atol=1e-12)
+
+
+def test_curvature_softens_a_sphere_on_a_convex_organ():
+    # Hertz's effective radius 1/(1/R + H) with the organ's mean curvature at the point; capped
+    # at MAX_CONFORMITY R on a concave one; flat tools unchanged.
+    from mjbem.models import MODELS_DIR
+    from mjbem.plugin import patch
+    from mjbem.plugin.scene import load_scene
+
+    _, _, plugin = load_scene(MODELS_DIR / "scenes" / "liver.xml")
+    pc = plugin.organs["liver"].coupling._patch
+    ids = np.arange(len(pc.curvature))
+    R = np.full(len(ids), 0.01)
+    kind = np.full(len(ids), patch.CURVED)
+    eff = pc.effective_tool(kind, R, ids)
+    H = pc.curvature
+    convex = H > 1.0
+    assert np.allclose(eff[convex], 1.0 / (1.0 / R[convex] + H[convex]))
+    assert np.all(eff[convex] < R[convex])
+    assert np.all(eff <= patch.MAX_CONFORMITY * R + 1e-15)
+    flat = pc.effective_tool(np.full(len(ids), patch.FLAT), R, ids)
+    assert np.array_equal(flat, R)

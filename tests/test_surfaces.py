@@ -373,3 +373,17 @@ def test_read_volume_errors(tmp_path):
         S.from_volume(S.Volume(np.ones((4, 4, 4), bool), np.ones(3) * 1e-3, np.zeros(3), np.eye(3)), 1e-3)
     with pytest.raises(ValueError, match="orthonormal"):
         S.from_volume(np.ones((4, 4, 4), bool), 1e-3, direction=np.diag([1.0, 2.0, 1.0]))
+
+
+def test_mean_curvature_of_a_sphere_converges():
+    # 1 / rho on a sphere of radius rho: the cotangent Laplacian over mixed Voronoi areas
+    from mjbem.surfaces.quality import mean_curvature
+    from mjbem.surfaces.shapes import geodesic_sphere
+
+    errors = []
+    for frequency in (4, 8):
+        v, f = geodesic_sphere(frequency)
+        H = mean_curvature(0.05 * np.asarray(v), np.asarray(f))
+        errors.append(np.abs(H * 0.05 - 1.0).max())
+    assert errors[0] < 2e-4 and errors[-1] < 5e-5  # measured 8.9e-5, 2.1e-5: O(h^2)
+    assert errors[1] < errors[0] / 3

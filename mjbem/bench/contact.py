@@ -11,7 +11,11 @@ on the liver's dome, and the force's convergence with the mesh (issue 11).
 - the liver (its model, E = 100 kPa, nu = 0.48), pressed at the right lobe's dome: the force of
   spheres R = 2.5-20 mm at 0.5-3 mm and its ratio to Hertz's half-space law (an upper bound
   for a held body: the body's own compliance is in series);
-- the same press at 600 / 1200 / 2400 coarse vertices (R = 2.5 and 10 mm, 0.5 and 2 mm).
+- the same press at 600 / 1200 / 2400 coarse vertices (R = 2.5 and 10 mm, 0.5 and 2 mm);
+- the liver against its contact FEM (:mod:`mjbem.reference.contact_fem`, the stored reference
+  of ``python -m mjbem.reference.contact_fem --write``): spheres of 2.5 and 10 mm at the dome
+  and near the thin inferior border, pushed along the fine surface's inward normal, the
+  mjbem force over the FEM's at each depth.
 """
 
 from __future__ import annotations
@@ -77,6 +81,24 @@ def liver_rows(radii, depths, coarse_vertices=None):
     return rows
 
 
+def fem_rows():
+    """Per site and radius: the depths (m), the mjbem forces and the contact FEM's (N)."""
+    from mjbem.models import MODELS_DIR
+    from mjbem.reference import contact as ref
+    from mjbem.reference import contact_fem as cf
+
+    stored = cf.stored_reference()
+    rows = []
+    for site, (point, direction) in cf.liver_sites().items():
+        for R in cf.LIVER_RADII:
+            case = max((c for c in stored["cases"] if c["site"] == site and c["radius"] == R),
+                       key=lambda c: c["level"])        # the finest level computed
+            forces, _ = ref.press_sphere(MODELS_DIR / "liver", R, case["depths"], site=point,
+                                         direction=direction, steps=80, hold=20)
+            rows.append((site, R, case["level"], case["depths"], forces, np.asarray(case["forces"])))
+    return rows
+
+
 def main(args) -> int:
     quick = args.quick
     start = time.perf_counter()
@@ -103,5 +125,11 @@ def main(args) -> int:
         rows = liver_rows((0.0025, 0.01), (0.0005, 0.002), coarse_vertices=n)
         cells = "  ".join(f"R {R * 1e3:g} mm: {F[0]:.3f} / {F[1]:.3f} N" for R, F, _ in rows)
         print(f"  {n:5d} coarse vertices (d 0.5 / 2 mm)  {cells}")
+    print("\nthe liver against its contact FEM (frictionless sphere, pushed along the inward "
+          "normal; its finest level computed): mjbem N / FEM N (ratio)")
+    for site, R, level, depths, F, fem in fem_rows():
+        cells = "  ".join(f"d {d * 1e3:g} mm {f:.3f} / {g:.3f} ({f / g:.2f})"
+                          for d, f, g in zip(depths, F, fem))
+        print(f"  {site:6s} R {R * 1e3:4g} mm (level {level}): {cells}")
     print(f"\n({time.perf_counter() - start:.0f} s)")
     return 0

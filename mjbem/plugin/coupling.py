@@ -261,6 +261,14 @@ class OrganCoupling:
             incidence = (np.arange(p + 1, dtype=np.int64), np.arange(p, dtype=np.int64))
             self._target_corners = np.repeat(np.arange(p)[:, None], 3, axis=1)
             self._target_weights = np.tile([1.0, 0.0, 0.0], (p, 1))
+        edge_max = float(np.max(np.linalg.norm(cv[cf] - cv[np.roll(cf, 1, axis=1)], axis=2)))
+        fine = getattr(surfaces, "fine", None)
+        chord = np.einsum("pk,pka->pa", self._target_weights,
+                          (cv if self._refined else rest)[self._target_corners])
+        if fine is not None:  # the contact on the organ's true surface (ContactPoints.onto)
+            self.points = self.points.onto(fine.vertices, fine.faces, 0.25 * edge_max)
+        #: (p, 3) m: each contact point's rest less the blend of its corners' rest targets
+        self._point_offset = self.points.rest - chord
         self.contact = _check_contact(contact, organ)
         self.C = self._contact_compliance()
 
@@ -285,7 +293,6 @@ class OrganCoupling:
         self._static_law = patch.static_laws(self._geom_kind, self._geom_size)
         self._pushed_law = np.isin(self._geom_kind, patch.ORIENTED)
 
-        edge_max = float(np.max(np.linalg.norm(cv[cf] - cv[np.roll(cf, 1, axis=1)], axis=2)))
         self.detector = ContactDetector(
             model, self._geoms, self._geom_body, self.pos, self.rot, self.points, incidence,
             (self._target_corners, self._target_weights), self.C.held,
@@ -349,15 +356,13 @@ class OrganCoupling:
         self._external = (np.asarray(particles, dtype=np.int64), f)
 
     def point_targets(self, idx=None) -> np.ndarray:
-        """Current elastic target positions of contact points (organ frame, m)."""
-        if not self._refined:
-            t = self.organ.particle_targets
-            return t if idx is None else t[idx]
-        coarse = self.organ.particle_targets[: self._n_coarse]
-        pts = self.points
-        if idx is None:
-            return np.einsum("pk,pkj->pj", pts.weights, coarse[pts.corners])
-        return np.einsum("pk,pkj->pj", pts.weights[idx], coarse[pts.corners[idx]])
+        """Current elastic target positions of contact points (organ frame, m): their rest
+        positions (on the organ's true surface) moved with the blend of their corners'
+        targets."""
+        idx = slice(None) if idx is None else idx
+        t = self.organ.particle_targets
+        w, c = self._target_weights[idx], self._target_corners[idx]
+        return np.einsum("pk,pkj->pj", w, t[c]) + self._point_offset[idx]
 
     def point_positions(self, idx=None) -> np.ndarray:
         """Current positions of contact points on the organ's particle surface (organ frame, m)."""
@@ -544,7 +549,7 @@ class OrganCoupling:
         f_pts = loads.points
         placed = f_pts[f_pts < self._n_coarse] if self._refined else f_pts
         if placed.size:
-            self.organ.place_particles(placed, self.point_targets(placed))
+            self.organ.place_particles(placed, self.organ.particle_targets[placed])
 
     def _forces_to_instruments(self, model, data, loads: _Loads, dt) -> None:
         """Forces on the instruments: their sensors' values (:attr:`instrument_forces`, world)
@@ -667,6 +672,7 @@ class OrganCoupling:
             kind[oriented], tool[oriented] = patch.contact_laws(
                 self._geom_kind[g], self._geom_size[g], self.detector.geom_frames()[g],
                 e[oriented])
+        tool = self._patch.effective_tool(kind, tool, pts)   # the organ's curvature
         group = 2 * self._body_slot[cgeom] + kind
         a = self._patch_radius[pts]
         new = ~(a > 0)

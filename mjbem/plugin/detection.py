@@ -205,8 +205,9 @@ class ContactDetector:
         self._frame = (pos, rot)
         self._grid = RestGrid.build(grid_points, edge_max).as_tuple()
         corners, weights = target_map
+        chord = np.einsum("pk,pka->pa", weights, np.asarray(grid_points, dtype=float)[corners])
         self._points = (incidence[0], incidence[1], corners, weights, points.rest, points.normals,
-                        np.ascontiguousarray(held))
+                        np.ascontiguousarray(held), np.ascontiguousarray(points.rest - chord))
         self._surface = (np.ascontiguousarray(surface[0], dtype=float),
                          np.ascontiguousarray(surface[1], dtype=np.int64))
         cap = max(1, ng * npts)

@@ -197,9 +197,11 @@ def detect(geom_table, poses, frame, history, targets, grid, points, state, surf
     - ``targets = (coarse, recompute, bounds)``: the coarse targets, whether they changed, and
       their box and largest displacement ``[lo, hi, umax]`` (updated when they did);
     - ``grid = (rest, lo, h, dims, start, verts)``: the rest grid of the broadphase;
-    - ``points = (vp_indptr, vp_indices, tcorners, tweights, rest, normals, held)``: vertex ->
-      point incidence, how a point's target follows from the coarse targets, the points' rest
-      positions and normals, the points on the held region;
+    - ``points = (vp_indptr, vp_indices, tcorners, tweights, rest, normals, held, offset)``:
+      vertex -> point incidence, how a point's target follows from the coarse targets, the
+      points' rest positions and normals, the points on the held region, and each point's rest
+      less the blend of its corners' rest targets (the points lie on the organ's true surface,
+      :meth:`mjbem.plugin.points.ContactPoints.onto`);
     - ``state = (dirs, dir_geom, warm, touching, inside_geom, overdriven, clear, clear_pose)``:
       frozen directions and their geoms, the points in contact at the last step, per geom
       whether it touches, started inside, asks for more than ``max_indent`` (written), and is
@@ -218,7 +220,7 @@ def detect(geom_table, poses, frame, history, targets, grid, points, state, surf
     has_prev, prev_pos, prev_mat, gpos, gmat = history
     coarse, recompute, bounds = targets
     coarse_rest, grid_lo, grid_h, grid_dims, grid_start, grid_verts = grid
-    vp_indptr, vp_indices, tcorners, tweights, rest, normals, held = points
+    vp_indptr, vp_indices, tcorners, tweights, rest, normals, held, offset = points
     dirs, dir_geom, warm, touching, inside_geom, overdriven, clear, clear_pose = state
     rest_v, rest_f = surface
     mark, slot, stamp, vbuf, pbuf, b_p, b_lo, b_un, b_m, b_g = scratch
@@ -424,7 +426,9 @@ def detect(geom_table, poses, frame, history, targets, grid, points, state, surf
                         dd += ex * ex
                 if dd >= reach * reach:
                     continue
-            t0 = t1 = t2 = 0.0
+            # the point now: its rest position (on the organ's true surface) moved by the
+            # blend of its corners' displacements (offset: rest less the corners' rest blend)
+            t0, t1, t2 = offset[j, 0], offset[j, 1], offset[j, 2]
             for q in range(3):
                 wq = tweights[j, q]
                 if wq != 0.0:

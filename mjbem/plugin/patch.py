@@ -53,8 +53,12 @@ Patch radius
   ``R_g`` its radius
   (sphere: ``size[0]``; capsule: its radius, treated as a sphere of that radius also when it
   lies along its side, where the true contact is a line; a cylinder pressing with its side,
-  likewise; ellipsoid: the mean of its semi-axes; :func:`contact_laws`). The organ's own
-  curvature is neglected (``1/R_eff = 1/R``). Because ``a`` depends on the force, the coupling
+  likewise; ellipsoid: the mean of its semi-axes; :func:`contact_laws`), with the organ's
+  own curvature where the point sits: Hertz's ``1 / R_eff = 1 / R + H`` (``H`` the coarse
+  surface's mean curvature, :func:`point_curvature`; a convex organ makes the contact softer:
+  the liver's dome, ``H`` about 16 /m, took 7-10 % off a 10 mm sphere's force against the
+  contact FEM, :mod:`mjbem.reference.contact_fem`; ``R_eff`` is capped at :data:`MAX_CONFORMITY`
+  ``R`` where the organ is concave). Because ``a`` depends on the force, the coupling
   iterates within the step (solve, update ``a``, re-solve; the fixed point contracts at
   ``<= 1/3``, :data:`MAX_ITERATIONS`, :data:`FORCE_RTOL`); a new patch starts from
   ``sqrt(R d)``, a point joining a patch in contact takes its radius, and a patch in contact
@@ -101,7 +105,8 @@ from mjbem.constants import TINY
 
 __all__ = ["PatchCorrection", "static_laws", "contact_laws", "ORIENTED", "END_ON_ANGLE",
            "hat_table", "cached_hat_table", "CUTOFF", "TAPER_START", "MAX_ITERATIONS",
-           "FORCE_RTOL", "LAG_RTOL", "MIN_RADIUS_FRACTION", "CURVED", "FLAT"]
+           "FORCE_RTOL", "LAG_RTOL", "MIN_RADIUS_FRACTION", "CURVED", "FLAT", "point_curvature",
+           "MAX_CONFORMITY"]
 
 #: The correction is exactly zero beyond this many coarse edge lengths.
 CUTOFF = 2.5
@@ -119,6 +124,10 @@ FORCE_RTOL = 1.0e-4
 LAG_RTOL = 3.0e-3
 #: Patch radii are at least this fraction of the coarse edge length.
 MIN_RADIUS_FRACTION = 0.02
+
+#: A concave organ surface (``H < 0``) raises a curved tool's effective radius at most this
+#: many times (a conforming contact is not Hertzian).
+MAX_CONFORMITY = 4.0
 
 #: Patch kinds per point.
 CURVED, FLAT = 0, 1
@@ -146,6 +155,26 @@ def static_laws(kinds, sizes):
     if ell.any():
         radius[ell] = s[ell].mean(axis=1)
     return np.full(len(t), CURVED, np.int64), radius
+
+
+def point_curvature(vertices, faces, points):
+    """The organ's mean curvature at contact ``points`` (1/m, convex positive): the coarse
+    mesh's vertex curvature (:func:`mjbem.surfaces.quality.mean_curvature`) averaged over each
+    vertex's one-ring (the discrete curvature of a mesh made from a segmentation is noisy from
+    vertex to vertex: 3-26 /m around the liver's dome), read with the points' barycentric
+    weights."""
+    from mjbem.surfaces.quality import face_normals, mean_curvature
+
+    v, f = np.asarray(vertices, dtype=float), np.asarray(faces, dtype=np.int64)
+    h = mean_curvature(v, f)
+    _, area = face_normals(v, f)
+    # the one-ring mean: each face's mean corner curvature, area-weighted, back to its corners
+    face_h = h[f].mean(axis=1) * area
+    total, weight = np.zeros(len(v)), np.zeros(len(v))
+    np.add.at(total, f.ravel(), np.repeat(face_h, 3))
+    np.add.at(weight, f.ravel(), np.repeat(area, 3))
+    ring = total / np.maximum(weight, TINY)
+    return np.einsum("pk,pk->p", points.weights, ring[points.corners])
 
 
 def contact_laws(kinds, sizes, mats, directions):
@@ -234,12 +263,21 @@ class PatchCorrection:
         self._corners = np.ascontiguousarray(points.corners, dtype=np.int64)
         self._rest = np.ascontiguousarray(points.rest, dtype=float)
         self._normals = np.ascontiguousarray(points.normals, dtype=float)
+        #: the organ's mean curvature at each contact point (1/m, :func:`point_curvature`)
+        self.curvature = point_curvature(v, f, points)
         loaded = np.unique(self._corners[self.weights > 0])
         #: the hat table ``H(k, x_m)`` (CSR rows ``k``: ``indptr, indices, values``) of every
         #: vertex a contact point can load (:func:`hat_table`), computed once per mesh
         self.table = cached_hat_table(self.vertices, self.faces, loaded, self.reach, cache)
 
     # ------------------------------------------------------------------------------------------
+
+    def effective_tool(self, kind, tool, ids):
+        """The curved rows' tool radius with the organ's curvature at their points ``ids``:
+        ``1 / (1 / R + H)``, at most :data:`MAX_CONFORMITY` ``R``; flat rows as they are."""
+        tool = np.asarray(tool, dtype=float)
+        inverse = np.maximum(1.0 / tool + self.curvature[ids], 1.0 / (MAX_CONFORMITY * tool))
+        return np.where(np.asarray(kind) == CURVED, 1.0 / inverse, tool)
 
     def initial_radius(self, kind, tool, depth, sharing=None):
         """Patch radii for points entering contact: ``sqrt(R d)`` (curved), the punch's

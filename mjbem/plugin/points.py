@@ -84,5 +84,25 @@ class ContactPoints:
         bary = np.r_[vbary, ebary, np.full((f, 3), 1.0 / 3.0)]
         return cls.from_mesh(vertices, faces, face, bary)
 
+    def onto(self, vertices, faces, reach: float) -> "ContactPoints":
+        """The points moved to their closest points on the surface ``(vertices, faces)`` (the
+        organ's fine surface, its true shape) where that lies within ``reach`` (m) and the
+        surface faces the same way there (normals within 60 degrees: not the other side of a
+        thin part); their faces, weights and normals kept.
+
+        The coarse mesh is a chord mesh of the fine surface: its vertices lie off it (the
+        remesher keeps the volume: 0.14 mm outside on the shipped liver) and its edge midpoints
+        and centroids inside, so a tool met the coarse points up to 0.3 mm early or late. A
+        Hertzian press's force goes as the depth to the 1.5: at 0.5 mm that was 44 % of the force
+        (``mjbem.reference.contact_fem``, the contact FEM on the fine surface).
+        """
+        from mjbem.surfaces.projector import Projector
+
+        closest, normals = Projector(np.asarray(vertices, dtype=float), np.asarray(faces)).project(self.rest)
+        near = ((np.linalg.norm(closest - self.rest, axis=1) <= reach)
+                & (np.einsum("pk,pk->p", normals, self.normals) > 0.5))
+        rest = np.where(near[:, None], closest, self.rest)
+        return dataclasses.replace(self, rest=rest)
+
     def __len__(self) -> int:
         return len(self.rest)

@@ -100,14 +100,16 @@ def punch_geoms(a):
     return [f'<geom type="cylinder" size="{a!r} 0.02" pos="0 0 0.02"/>']
 
 
-def press_tool(organ, geoms, depths, bottom, site=None, steps=60, hold=10, organ_keys=""):
+def press_tool(organ, geoms, depths, bottom, site=None, steps=60, hold=10, organ_keys="",
+               direction=None):
     """The settled force (N, its magnitude) of a mocap body with ``geoms`` (its lowest point
     ``bottom`` m below the body's origin) lowered over ``steps`` steps of 2 ms from 1 mm above
     ``site`` (organ frame, or a function of the contact points' rest positions giving it;
     default the contact point at the organ's top nearest its top centre) to each depth below
     it and held ``hold`` steps; and the coupling. ``organ`` an
     :class:`~mjbem.organ.organ.Organ`, or a model folder (then ``organ_keys``, e.g.
-    ``"; coarse_vertices=600"``, go into its scene entry)."""
+    ``"; coarse_vertices=600"``, go into its scene entry). ``direction``: the unit push (into
+    the organ; default ``-z``), the body turned so that its own ``-z`` points along it."""
     import mujoco
 
     from mjbem.plugin.scene import load_scene
@@ -128,12 +130,15 @@ def press_tool(organ, geoms, depths, bottom, site=None, steps=60, hold=10, organ
     elif callable(site):
         site = site(rest)
     site = np.asarray(site, dtype=float)
+    push = np.array([0.0, 0.0, -1.0]) if direction is None else np.asarray(direction, dtype=float)
+    push = push / np.linalg.norm(push)
+    mujoco.mju_quatZ2Vec(data.mocap_quat[0], -push)
     forces = []
     for d in np.atleast_1d(depths):
         plugin.reset()
-        top, low = site[2] + bottom + 1e-3, site[2] + bottom - d
-        for z in np.r_[np.linspace(top, low, steps), np.full(hold, low)]:
-            data.mocap_pos[0] = [site[0], site[1], z]
+        # travel: how far the tool's lowest point is past the site along the push
+        for travel in np.r_[np.linspace(-1e-3, d, steps), np.full(hold, d)]:
+            data.mocap_pos[0] = site + (travel - bottom) * push
             plugin.step()
         forces.append(float(np.linalg.norm(plugin.force("organ"))))
     return np.array(forces), cp

@@ -579,6 +579,50 @@ def _tet_mesh(problem: ClampPatchProblem, refinement: int, base_frequency: int |
     return _untangle(skfem, mesh2, mesh1, doflocs, nv + edge), mesh1
 
 
+def p2_mesh(vertices, faces, interior_edge: float, project=None):
+    """Isoparametric quadratic tetrahedral mesh of a closed surface that keeps it as given.
+
+    TetGen quality mesh (radius-edge ratio ``_TETGEN_MINRATIO``, dihedral angles >=
+    ``_TETGEN_MINDIHEDRAL``, interior tetrahedra no larger than a regular one of edge
+    ``interior_edge``); with ``project`` (``project(points (k, 3)) -> (k, 3)``, onto the true
+    surface) the mid-edge nodes of boundary edges are moved onto it (elements this would fold
+    keep straight edges, :func:`_untangle`).
+
+    Returns
+    -------
+    mesh : skfem.MeshTet2
+        With ``n_straightened``: moved nodes put back on their chords.
+    mesh1 : skfem.MeshTet
+        Its linear counterpart (same vertices and tetrahedra; the surface vertices first).
+    """
+    tetgen = require("tetgen", "fem")
+    skfem = require("skfem", "fem")
+    vertices = np.asarray(vertices, dtype=float)
+    tg = tetgen.TetGen(vertices, np.asarray(faces).astype(np.int32))
+    nodes, tets, *_ = tg.tetrahedralize(
+        quality=True, nobisect=True, minratio=_TETGEN_MINRATIO, mindihedral=_TETGEN_MINDIHEDRAL,
+        fixedvolume=True, maxvolume=float(interior_edge) ** 3 / (6.0 * np.sqrt(2.0)))
+    if not np.allclose(nodes[: len(vertices)], vertices, rtol=0, atol=1e-12):
+        raise RuntimeError("TetGen did not keep the surface vertices first and unchanged")
+    mesh1 = skfem.MeshTet(np.ascontiguousarray(nodes.T, dtype=float),
+                          np.ascontiguousarray(tets.T, dtype=np.int64))
+    boundary = mesh1.boundary_facets()
+    if boundary.size != len(faces) or mesh1.facets[:, boundary].max() >= len(vertices):
+        raise RuntimeError(f"TetGen changed the surface: {boundary.size} boundary facets for "
+                           f"{len(faces)} input triangles")
+    mesh2 = skfem.MeshTet2.from_mesh(mesh1)
+    if project is None:
+        mesh2.n_straightened = 0
+        return mesh2, mesh1
+    nv = mesh1.nvertices
+    dofs = np.unique(mesh2.dofs.get_facet_dofs(boundary).flatten())
+    edge = dofs[dofs >= nv] - nv
+    a, b = mesh1.edges[:, edge]
+    doflocs = mesh2.doflocs.copy()
+    doflocs[:, nv + edge] = np.asarray(project(0.5 * (mesh1.p[:, a] + mesh1.p[:, b]).T)).T
+    return _untangle(skfem, mesh2, mesh1, doflocs, nv + edge), mesh1
+
+
 def _untangle(skfem, mesh2, mesh1, doflocs, moved):
     """The curved mesh, with the moved mid-edge nodes of badly distorted elements put back
     on their chords.

@@ -278,9 +278,6 @@ MIXED_FROM_NU = 0.49
 
 #: Growth of the target edge length per unit distance from the held-region boundary.
 _GRADING = 0.5
-#: TetGen quality switches (radius-edge ratio, minimum dihedral angle in degrees).
-_TETGEN_MINRATIO = 1.5
-_TETGEN_MINDIHEDRAL = 12.0
 #: Interior tetrahedra no larger than a regular one of this times the uniform surface edge.
 _INTERIOR_SIZE = 1.5
 
@@ -341,37 +338,13 @@ def fem_surface(problem: OrganPatchProblem, level: int):
 def _fem_mesh(problem: OrganPatchProblem, level: int):
     """Isoparametric P2 tetrahedral mesh of the organ: ``(MeshTet2, MeshTet1, info)``; the
     mid-edge nodes of boundary edges are projected onto the fine surface."""
-    from mjbem.reference import fem as fr
-    from mjbem._optional import require
+    from mjbem.reference.fem import p2_mesh
     from mjbem.surfaces.projector import Projector
 
-    tetgen = require("tetgen", "fem")
-    skfem = require("skfem", "fem")
     vertices, faces, h0 = fem_surface(problem, level)
-    tg = tetgen.TetGen(vertices, faces.astype(np.int32))
-    nodes, tets, *_ = tg.tetrahedralize(
-        quality=True, nobisect=True, minratio=_TETGEN_MINRATIO, mindihedral=_TETGEN_MINDIHEDRAL,
-        fixedvolume=True, maxvolume=(_INTERIOR_SIZE * h0) ** 3 / (6.0 * np.sqrt(2.0)))
-    if not np.allclose(nodes[: len(vertices)], vertices, rtol=0, atol=1e-12):
-        raise RuntimeError("TetGen did not keep the surface vertices first and unchanged")
-    mesh1 = skfem.MeshTet(np.ascontiguousarray(nodes.T, dtype=float),
-                          np.ascontiguousarray(tets.T, dtype=np.int64))
-    boundary = mesh1.boundary_facets()
-    if boundary.size != len(faces) or mesh1.facets[:, boundary].max() >= len(vertices):
-        raise RuntimeError(f"TetGen changed the surface: {boundary.size} boundary facets for "
-                           f"{len(faces)} input triangles")
-    mesh2 = skfem.MeshTet2.from_mesh(mesh1)
-    nv = mesh1.nvertices
-    dofs = np.unique(mesh2.dofs.get_facet_dofs(boundary).flatten())
-    edge = dofs[dofs >= nv] - nv
-    a, b = mesh1.edges[:, edge]
-    fine_v, fine_f = problem.fine_surface()
-    mid = Projector(fine_v, fine_f).project(0.5 * (mesh1.p[:, a] + mesh1.p[:, b]).T)[0]
-    doflocs = mesh2.doflocs.copy()
-    doflocs[:, nv + edge] = mid.T
-    mesh = fr._untangle(skfem, mesh2, mesh1, doflocs, nv + edge)
-    info = dict(n_surface_vertices=int(len(vertices)), h0=h0,
-                n_straightened=int(getattr(mesh, "n_straightened", 0)))
+    projector = Projector(*problem.fine_surface())
+    mesh, mesh1 = p2_mesh(vertices, faces, _INTERIOR_SIZE * h0, lambda p: projector.project(p)[0])
+    info = dict(n_surface_vertices=int(len(vertices)), h0=h0, n_straightened=int(mesh.n_straightened))
     return mesh, mesh1, info
 
 
@@ -458,7 +431,7 @@ def _checked_level(level) -> int:
 
 def _cache_key(problem: OrganPatchProblem, nu: float, level: int) -> str:
     from mjbem.bem import cache
-
+    from mjbem.reference import fem
     from mjbem.surfaces.refine import BISECT_SLACK   # the graded bisection's (bisect_toward)
 
     vertices, faces = problem.fine_surface()
@@ -466,7 +439,7 @@ def _cache_key(problem: OrganPatchProblem, nu: float, level: int) -> str:
         "organ-fem-reference", _METHOD_VERSION, problem.organ, float(problem.width),
         float(problem.p0), [float(c) for c in LOAD_TARGETS[problem.organ]], vertices,
         faces, repr(problem.rule), float(nu), int(level), repr(LEVELS[level]),
-        MIXED_FROM_NU, _GRADING, BISECT_SLACK, _TETGEN_MINRATIO, _TETGEN_MINDIHEDRAL,
+        MIXED_FROM_NU, _GRADING, BISECT_SLACK, fem._TETGEN_MINRATIO, fem._TETGEN_MINDIHEDRAL,
         _INTERIOR_SIZE)
     return f"organfem-{digest}"
 

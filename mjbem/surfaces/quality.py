@@ -1,4 +1,5 @@
-"""Measures of a triangle mesh: face and vertex normals, interior angles, :func:`mesh_quality`."""
+"""Measures of a triangle mesh: face and vertex normals, interior angles, mean curvature,
+:func:`mesh_quality`."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from mjbem.constants import TINY
 from mjbem.surfaces.meshcheck import signed_volume
 
 __all__ = ["MeshQuality", "mesh_quality", "face_normals", "vertex_normals", "corner_angles",
-           "min_corner_angle"]
+           "min_corner_angle", "mean_curvature"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,42 @@ def vertex_normals(v, f):
     vn = np.zeros_like(v)
     np.add.at(vn, f.ravel(), np.repeat(fn * area[:, None], 3, axis=0))
     return vn / np.maximum(np.linalg.norm(vn, axis=1), TINY)[:, None]
+
+
+def mean_curvature(v, f):
+    """Mean curvature ``H = (k1 + k2) / 2`` at each vertex of a closed mesh, ``(n,)`` (1/m;
+    positive where the surface is convex, ``1 / rho`` on a sphere of radius ``rho``).
+
+    The cotangent Laplacian of the positions over the vertex's mixed Voronoi area,
+    ``Delta x = -2 H n`` (Meyer, Desbrun, Schroeder and Barr 2003), read along the area-weighted
+    vertex normal. A coarse mesh gives the curvature at its own scale (the bumps of a finer
+    surface between its vertices are not in it).
+    """
+    v, f = np.asarray(v, dtype=float), np.asarray(f, dtype=np.int64)
+    laplacian = np.zeros_like(v)
+    area = np.zeros(len(v))
+    p = [v[f[:, k]] for k in range(3)]
+    cots = []
+    for k in range(3):
+        u, w = p[(k + 1) % 3] - p[k], p[(k + 2) % 3] - p[k]
+        cots.append(np.einsum("fi,fi->f", u, w) / np.maximum(np.linalg.norm(np.cross(u, w), axis=1), TINY))
+    _, face_area = face_normals(v, f)
+    obtuse = np.stack(cots, axis=1) < 0  # (f, 3): the corner's angle is over 90 degrees
+    for k in range(3):  # the corner k's angle weighs the opposite edge (i, j)
+        i, j = (k + 1) % 3, (k + 2) % 3
+        d = p[j] - p[i]
+        edge = d * (0.5 * cots[k])[:, None]
+        np.add.at(laplacian, f[:, i], edge)
+        np.add.at(laplacian, f[:, j], -edge)
+        voronoi = np.einsum("fi,fi->f", d, d) * cots[k] / 8.0
+        ok = ~obtuse.any(axis=1)
+        np.add.at(area, f[ok, i], voronoi[ok])
+        np.add.at(area, f[ok, j], voronoi[ok])
+    bad = obtuse.any(axis=1)  # obtuse triangles: half their area to the obtuse corner
+    for k in range(3):
+        share = np.where(obtuse[bad, k], 0.5, 0.25) * face_area[bad]
+        np.add.at(area, f[bad, k], share)
+    return -0.5 * np.einsum("ni,ni->n", laplacian, vertex_normals(v, f)) / np.maximum(area, TINY)
 
 
 def corner_angles(p0, p1, p2):
