@@ -86,9 +86,9 @@ def test_liver_reference_is_what_the_code_computes():
 
 
 def test_liver_reference_converged():
-    # The stored reference: every site and radius at level 0, and those computed at level 1
-    # (patch edges a third and a sixth-root-two of the smallest Hertz radius) within 2 % of it
-    # at every depth (measured: within 0.8 %).
+    # The stored reference: every site and radius at levels 0 and 1 (patch edges a third and a
+    # sixth-root-two of the smallest Hertz radius), within 2 % of each other at every depth
+    # (measured: within 0.8 %).
     stored = cf.stored_reference()
     levels = stored["levels"]
     assert len(levels) >= 2
@@ -101,7 +101,7 @@ def test_liver_reference_converged():
                 pairs += 1
                 assert np.allclose(found[levels[-1]]["forces"], found[levels[0]]["forces"],
                                    rtol=0.02, atol=0)
-    assert pairs >= 3
+    assert pairs == 4
 
 
 def _liver_ratios(deepest: bool):

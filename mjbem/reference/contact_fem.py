@@ -38,7 +38,7 @@ Validation (``tests/test_contact_fem.py``): on the 12 x 12 x 6 cm block bonded o
 on a half-space (Segedin; 0.99 / 0.98 / 0.97 of Hertz's paraboloid) times Dimitriadis' layer
 factor with 0.8 mm patch edges, 0.4 / 0.1 / 0.2 % with 0.4 mm. On the liver
 (:func:`liver_reference`, ``python -m mjbem.reference.contact_fem``) levels 0 and 1 of
-:data:`LIVER_LEVELS` agree within 0.5 % (about 100k and 125k unknowns, 1.5-10 min a case on
+:data:`LIVER_LEVELS` agree within 0.8 % (about 100k and 125k unknowns, 1.5-10 min a case on
 two shared cores).
 """
 
