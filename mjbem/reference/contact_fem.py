@@ -258,6 +258,9 @@ class _ProjectedCG:
 
     def __init__(self, k, precondition):
         self.k, self.precondition = k, precondition
+        #: a floor for the residual's reference norm (the first solve of a depth sets it, so
+        #: that warm-started solves do not chase a tiny initial residual)
+        self.scale = 0.0
 
     def solve(self, b_active, g_active, u0):
         from scipy.sparse.linalg import splu
@@ -290,13 +293,12 @@ class _ProjectedCG:
         force = -lu.solve(b_active @ (self.k @ u))  # lambda_v: the sphere's push on vertex v (N)
         return u, force, iterations
 
-    scale = 0.0
-
 
 def press_forces(mesh, mesh1, poisson_ratio: float, held, press: SpherePress, depths, *,
-                 verbose: bool = False):
+                 verbose: int = 0):
     """Forces (N, for ``E = 1`` Pa) of ``press`` at each of ``depths`` (m, increasing) on the
-    P2 mesh ``(mesh, mesh1)`` held where ``held(x (m, 3)) -> (m,) bool`` says (boundary nodes).
+    P2 mesh ``(mesh, mesh1)`` held where ``held(x (m, 3)) -> (m,) bool`` says (boundary nodes);
+    ``verbose``: 1 a line per depth, 2 also per active-set sweep.
 
     Returns
     -------
