@@ -130,14 +130,14 @@ def _liver_ratios(deepest: bool):
 def test_liver_press_within_ten_percent_of_the_contact_fem():
     # Issue 11's target: the physical contact at the default resolution within 10 % of the
     # contact FEM for both radii, both sites, every depth (the same sphere pose on the fine
-    # surface, pushed along its inward normal). Measured: -3.6 % to +5.1 % to 2 mm.
+    # surface, pushed along its inward normal). Measured: -4.0 % to +6.0 % to 2 mm.
     for key, ratio in _liver_ratios(deepest=False).items():
         assert np.all(np.abs(ratio - 1.0) < 0.10), (key, ratio)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="a 10 mm sphere 3 mm deep (a 5.5 mm patch over a few "
-                   "contact points) is 10.7 % (border) and 12.3 % (dome) above the contact FEM; "
+@pytest.mark.xfail(strict=True, reason="a 10 mm sphere 3 mm deep at the dome (a 5.5 mm patch, "
+                   "most of its force on one row) is 14 % above the contact FEM (the border 8.6 %); "
                    "the same press is 1.6 % above on the flat block")
 def test_liver_deep_wide_press_within_ten_percent_of_the_contact_fem():
     for key, ratio in _liver_ratios(deepest=True).items():

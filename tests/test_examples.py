@@ -72,20 +72,42 @@ def test_render_episode(tmp_path, monkeypatch):
 
 def test_teleop_headless(monkeypatch):
     pytest.importorskip("gymnasium")
+    import mujoco
+
+    from mjbem.surfaces.projector import Projector
+
     module = run_example("teleop.py", monkeypatch=monkeypatch)
     result = module["main"](["--quick"])
-    forces = result["forces"]
-    assert forces.shape == (120, 3)
-    # The scripted device presses the 2.5 mm tip 0.3 mm past the contact point: Hertz's
-    # F = 4/3 E* sqrt(R) d^1.5 with the task's E in 100-110 kPa, nu in 0.46-0.5 is 0.044-0.051 N;
-    # the liver's own compliance in series lowers it (by 9 % on a run), and the servo may lag the
-    # device by a little: between half the smaller and 1.1 times the larger. No force, a force
-    # from a wrong depth, radius (the handle, the pressure mask's 2 cm patch) or modulus scale
-    # falls outside.
-    E_star = np.array([100e3 / (1 - 0.46**2), 110e3 / (1 - 0.5**2)])
-    hertz = 4.0 / 3.0 * E_star * np.sqrt(0.0025) * 0.0003**1.5
-    peak = np.linalg.norm(forces, axis=1).max()
-    assert 0.5 * hertz[0] < peak < 1.1 * hertz[1], peak
+    assert result["forces"].shape == (120, 3)
+    # The same scripted press, followed step by step: the 2.5 mm tip's depth into the organ's
+    # true (fine) surface (the servo overshoots the device's 0.3 mm to about 0.7 mm) and the
+    # force fed back. At the peak the force is Hertz's F = 4/3 E* sqrt(R) d^1.5 at that depth
+    # (the task's own E and nu), less the liver's compliance in series (a few per cent) and the
+    # step's lag: between 0.7 and 1.05 of it. A force from the contact points' depth instead of
+    # the tool's (0.032 N here before the apex row: 0.19 of it), the handle, the pressure mask's
+    # 2 cm patch or a wrong modulus scale falls outside.
+    device = module["ScriptedDevice"](lambda t: (np.zeros(3), 1.0))
+    example = module["TeleopExample"]("mjbem/Palpation-v0", device, 0)
+    u = example.env.unwrapped
+    device.trajectory = module["press_and_circle"](module["press_goal"](u),
+                                                   reach=min(2.0, 0.5 * 120 * u.control_dt))
+    cp = next(iter(u.plugin.organs.values())).coupling
+    fine = cp.organ.surfaces.fine
+    projector = Projector(np.asarray(fine.vertices), np.asarray(fine.faces))
+    tip = next(g for g in range(u.model.ngeom) if u.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE
+               and u.model.geom_bodyid[g] == cp.instruments[0].root)
+    R = float(u.model.geom_size[tip][0])
+    forces, depths = [], []
+    for _ in range(120):
+        forces.append(float(np.linalg.norm(example.step())))
+        centre = cp.to_organ(u.data.geom_xpos[tip][None])
+        depths.append(R - float(np.linalg.norm(projector.closest(centre)[0][0] - centre[0])))
+    k = int(np.argmax(forces))
+    material = cp.organ.material
+    E_star = material.young_modulus / (1.0 - material.poisson_ratio**2)
+    hertz = 4.0 / 3.0 * E_star * np.sqrt(R) * max(depths[k], 0.0) ** 1.5
+    assert 0.2e-3 < depths[k] < 1.2e-3, depths[k]
+    assert 0.7 * hertz < forces[k] < 1.05 * hertz, (forces[k], hertz, depths[k])
 
 
 def test_teleop_device_interface():

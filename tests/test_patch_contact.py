@@ -209,13 +209,12 @@ def test_compiled_correction_is_the_formula(blocks):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the patch is centred on contact points: a sphere whose "
-                   "axis passes between them feels 0.27-1.22 of the corrected Hertz force on the "
-                   "block (600-2400 vertices, sites 0-2.6 mm off a point, d 0.5-3 mm); issue 11")
 def test_sphere_force_does_not_depend_on_where_between_the_points_it_presses():
-    # A 10 mm sphere pressed at three sites of the block's top (one on a contact point, two
-    # between points) at 600 and 2400 coarse vertices: the force is the tool's and the
-    # tissue's, not the mesh's; within 8 % of the corrected Hertz law (issue 11's target).
+    # A 10 mm sphere pressed at three sites of the block's top (near the centre point, 1.3 and
+    # 2.6 mm from the nearest points) at 600 and 2400 coarse vertices: the force is the tool's
+    # and the tissue's, not the mesh's. With the patch centred on the points it was 0.27-1.22 of
+    # the corrected Hertz law; with its apex row (OrganCoupling._seat_apexes) 0.982-0.994
+    # (measured): 3 % allowed (the layer factor's fit and the sphere against the paraboloid).
     E, nu, R, h = 1.0, 0.48, 0.01, ref.BLOCK_SIZE[2]
     depths = [0.0005, 0.001, 0.003]
     for n in (600, 2400):
@@ -224,7 +223,7 @@ def test_sphere_force_does_not_depend_on_where_between_the_points_it_presses():
             forces, _ = ref.press_sphere(
                 organ, R, depths, site=lambda rest: np.array([off[0], off[1], rest[:, 2].max()]))
             ratio = forces / ref.corrected_hertz(E, nu, R, np.asarray(depths), h)
-            assert np.all(np.abs(ratio - 1.0) < 0.08), (n, off, ratio)
+            assert np.all(np.abs(ratio - 1.0) < 0.03), (n, off, ratio)
 
 
 def test_contact_points_lie_on_the_true_surface():

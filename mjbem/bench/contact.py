@@ -12,6 +12,8 @@ on the liver's dome, and the force's convergence with the mesh (issue 11).
   spheres R = 2.5-20 mm at 0.5-3 mm and its ratio to Hertz's half-space law (an upper bound
   for a held body: the body's own compliance is in series);
 - the same press at 600 / 1200 / 2400 coarse vertices (R = 2.5 and 10 mm, 0.5 and 2 mm);
+- the block's 10 mm sphere pressed between contact points (0, 1.3 and 2.6 mm from the nearest)
+  at 600 and 2400 vertices, over the corrected Hertz law;
 - the liver against its contact FEM (:mod:`mjbem.reference.contact_fem`, the stored reference
   of ``python -m mjbem.reference.contact_fem --write``): spheres of 2.5 and 10 mm at the dome
   and near the thin inferior border, pushed along the fine surface's inward normal, the
@@ -81,6 +83,25 @@ def liver_rows(radii, depths, coarse_vertices=None):
     return rows
 
 
+#: Sites on the block's top (m, from its centre): near the centre point, 1.3 and 2.6 mm off points.
+BETWEEN = ((0.0, 0.0), (0.0011, 0.0007), (0.0023, -0.0012))
+
+
+def between_rows(resolutions=(600, 2400), R=0.01, depths=(0.0005, 0.001, 0.003), nu=0.48):
+    """Per resolution and site: the 10 mm sphere's force over the corrected Hertz law."""
+    from mjbem.reference import contact as ref
+
+    h = ref.BLOCK_SIZE[2]
+    rows = []
+    for n in resolutions:
+        organ = ref.block_organ(n, nu, 1.0)
+        for off in BETWEEN:
+            F, _ = ref.press_sphere(organ, R, depths,
+                                    site=lambda rest: np.array([off[0], off[1], rest[:, 2].max()]))
+            rows.append((n, off, F / ref.corrected_hertz(1.0, nu, R, np.asarray(depths), h)))
+    return rows
+
+
 def fem_rows():
     """Per site and radius: the depths (m), the mjbem forces and the contact FEM's (N)."""
     from mjbem.models import MODELS_DIR
@@ -112,6 +133,10 @@ def main(args) -> int:
         cells = "  ".join(f"{R * 1e3:g} mm {x:.3f}" for R, x in zip(radii, spheres))
         flat = "  ".join(f"{a * 1e3:g} mm {x:.3f}" for a, x in zip(PUNCHES, punches))
         print(f"  {nu:<7g} {cells:<48s} {flat:<28s} {ratio:.3f}")
+    print("\nthe block's 10 mm sphere between contact points (nu 0.48): mjbem / analytic at d 0.5 / 1 / 3 mm")
+    for n, off, ratio in between_rows():
+        print(f"  {n:5d} vertices, site ({off[0] * 1e3:.1f}, {off[1] * 1e3:.1f}) mm: "
+              + " / ".join(f"{x:.3f}" for x in ratio))
     depths = DEPTHS[::3] if quick else DEPTHS
     print("\nliver (its model, E 100 kPa, nu 0.48), the right lobe's dome: force (N) and its ratio "
           "to Hertz's half-space law")

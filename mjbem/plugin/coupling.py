@@ -67,7 +67,7 @@ from typing import NamedTuple
 import numpy as np
 import scipy.sparse as sp
 
-from mjbem.plugin import patch, solve_kernels
+from mjbem.plugin import patch, patch_kernels, solve_kernels
 from mjbem.plugin.compliance import MaskedCompliance
 from mjbem.plugin.detection import (
     CONTACT_MARGIN,
@@ -265,8 +265,11 @@ class OrganCoupling:
         fine = getattr(surfaces, "fine", None)
         chord = np.einsum("pk,pka->pa", self._target_weights,
                           (cv if self._refined else rest)[self._target_corners])
+        #: (p, 3): the organ's surface normal at each contact point (its fine surface's)
+        self._surface_normals = self.points.normals
         if fine is not None:  # the contact on the organ's true surface (ContactPoints.onto)
-            self.points = self.points.onto(fine.vertices, fine.faces, 0.25 * edge_max)
+            self.points, self._surface_normals = self.points.onto(fine.vertices, fine.faces,
+                                                                  0.25 * edge_max)
         #: (p, 3) m: each contact point's rest less the blend of its corners' rest targets
         self._point_offset = self.points.rest - chord
         self.contact = _check_contact(contact, organ)
@@ -499,6 +502,10 @@ class OrganCoupling:
             u_g = np.zeros((len(gp), 3)) if gp.size else u_c
         else:
             u_c, u_g = self._external_displacement(cand), self._external_displacement(gp)
+        frozen = mdir                        # the detector keeps the points' own lines
+        apexes = None
+        if self._patch is not None and len(cand):
+            req, mdir, apexes = self._seat_apexes(cand, req, cgeom, mdir)
         point, e, rhs, uni, owners, G, dynamic, warm = solve_kernels.assemble(
             cand, req, cgeom, mdir, u_c, gp, gbody, gtarget, u_g, pts.rest, self._geom_body,
             self.wrenches.body_dofs, self.detector.direction_geom, self._broadphase_targets(),
@@ -511,12 +518,12 @@ class OrganCoupling:
                 z, Kd, iters, active = solve_contacts(A, rhs, uni, G if dynamic else None, warm=warm)
             else:
                 z, Kd, iters, active = self._solve_patch(point, e, rhs, uni, G if dynamic else None,
-                                                         warm, cgeom)
+                                                         warm, cgeom, apexes)
             if dynamic:
                 K = Kd
             ac = active[: len(cand)]
             # directions stay fixed while a point is in contact or near the tool
-            self.detector.keep_in_contact(cand[ac], cgeom[ac], mdir[ac], cand)
+            self.detector.keep_in_contact(cand[ac], cgeom[ac], frozen[ac], cand)
             f_pts, f_org, f_owner, nodes, nodal, instrument = solve_kernels.loads(
                 cand, cgeom, mdir, gp, gbody, ginstr, z, self._geom_body, self._geom_instrument,
                 owners, self._target_corners if not self._refined else pts.corners, pts.weights,
@@ -644,7 +651,29 @@ class OrganCoupling:
             organ.material.young_modulus, organ.material.poisson_ratio)
         return C
 
-    def _solve_patch(self, point, e, rhs, uni, G, warm, cgeom):
+    def _seat_apexes(self, cand, req, cgeom, mdir):
+        """A curved tool's Hertz patch is centred where its core is nearest the organ (its
+        apex), not on whichever contact point lies near it: a point carries its share of the
+        patch centred on itself, so a sphere whose axis passed 2.6 mm from the nearest point
+        felt 0.27 of Hertz's force at 0.5 mm (block, 600 vertices; 0.27-1.22 over sites and
+        resolutions; now 0.98-0.99 everywhere, ``tests/test_patch_contact.py``). Per body's
+        curved patch (spheres, capsules, ellipsoids), the row of the point nearest its geom's core
+        axis (across the organ's surface normal at the point, :attr:`_surface_normals`) is
+        moved to the apex: its rest position shifted across that normal onto the core's axis
+        (and down by the organ's curvature), its line through the core and its depth along it
+        (:func:`~mjbem.plugin.geometry.line_interval`; along the point's own frozen line
+        instead the block's presses between points were 0.99-1.05 of the law, against
+        0.98-0.99); its load stays on its point's face corners, the detector keeps the point's
+        own line (:func:`mjbem.plugin.patch_kernels.apexes`). Returns ``req``, ``mdir``
+        (copies) and the rows' rest positions (None when no row moved)."""
+        frames = self.detector.geom_frames()
+        req, mdir, rest, moved = patch_kernels.apexes(
+            cand, req, cgeom, mdir, self.point_targets(cand), self._geom_kind, self._geom_size,
+            self.detector.geom_positions(), frames, self._body_slot, self.points.rest,
+            self._surface_normals, self._patch.curvature, self._patch.weights, self._patch.edge)
+        return req, mdir, (rest if moved else None)
+
+    def _solve_patch(self, point, e, rhs, uni, G, warm, cgeom, apexes=None):
         """``contact="patch"``: the contact solve on the coarse operator plus the sub-element
         correction of the instruments' patches (:mod:`mjbem.plugin.patch`), iterated within
         the step because a curved tool's patch grows with its force: solve, update the
@@ -662,9 +691,9 @@ class OrganCoupling:
             self._forget_patches()
             return solve_contacts(A0, rhs, uni, G, warm=warm)
         pts = point[:nc]
-        if (not self.stats["matrix_reused"] or self._patch_pairs is None
+        if (apexes is not None or not self.stats["matrix_reused"] or self._patch_pairs is None
                 or self._patch_pairs.r.shape[0] != nc):
-            self._patch_pairs = self._patch.prepare(pts, e[:nc])
+            self._patch_pairs = self._patch.prepare(pts, e[:nc], apexes)
         kind, tool = self._static_law[0][cgeom], self._static_law[1][cgeom]
         oriented = np.flatnonzero(self._pushed_law[cgeom])
         if oriented.size:                    # boxes and cylinders: the face across the push

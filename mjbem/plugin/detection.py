@@ -266,6 +266,10 @@ class ContactDetector:
         self.held_contacts = int(held)
         return Contacts(cand, req, cgeom, un, m)
 
+    def geom_positions(self) -> np.ndarray:
+        """(g, 3): the geoms' positions at this step (organ frame, m)."""
+        return self._last_pose[0]
+
     def geom_frames(self) -> np.ndarray:
         """(g, 3, 3): the geoms' rotations at this step (organ frame; columns their axes)."""
         return self._last_pose[1]

@@ -296,16 +296,23 @@ class PatchCorrection:
         return patch_kernels.radii(z, group, kind, tool, radius, history, int(iteration),
                                    self.e_star, self.min_radius)
 
-    def prepare(self, points, directions) -> "_Pairs":
+    def prepare(self, points, directions, positions=None) -> "_Pairs":
         """What ``dA`` needs of a constraint set besides the patch radii: the points' distances,
         the coarse near field (the hat fields of ``j``'s corners at ``i``'s corners), the
         directions' factor and the taper (:func:`mjbem.plugin.patch_kernels.pairs`; reused
-        while the set is unchanged)."""
+        while the set is unchanged); ``positions``: the rows' rest positions where they are not
+        their points' (an apex row)."""
         points = np.ascontiguousarray(points, dtype=np.int64)
         e = np.ascontiguousarray(directions, dtype=float).reshape(len(points), 3)
-        r, factor, coarse = patch_kernels.pairs(
-            points, e, self._rest, self._normals, self._corners, self.weights, *self.table,
-            self.edge, CUTOFF, TAPER_START, self.tangential, self.e_star)
+        if positions is None:
+            r, factor, coarse = patch_kernels.pairs(
+                points, e, self._rest, self._normals, self._corners, self.weights, *self.table,
+                self.edge, CUTOFF, TAPER_START, self.tangential, self.e_star)
+        else:  # the rows at ``positions (c, 3)`` (a patch's apex row, core_apexes)
+            r, factor, coarse = patch_kernels.pairs(
+                np.arange(len(points)), e, np.ascontiguousarray(positions, dtype=float),
+                self._normals[points], self._corners[points], self.weights[points], *self.table,
+                self.edge, CUTOFF, TAPER_START, self.tangential, self.e_star)
         return _Pairs(r, factor, coarse)
 
     def corrected(self, A0, kind, radius, pairs) -> np.ndarray:

@@ -11,7 +11,95 @@ of each, not with their square.
 import numpy as np
 from numba import njit
 
+from mjbem.plugin.kernels import interval1
+
 CURVED = 0          # mjbem.plugin.patch.CURVED: Hertz's pressure; else a flat punch
+_SPHERE, _CAPSULE, _ELLIPSOID = 2, 3, 4   # mujoco.mjtGeom: the kinds with an apex row
+
+
+@njit(cache=True)
+def _core(kind, size, pos, R, x0, x1, x2):
+    """The nearest point of a curved geom's core to ``x`` (a capsule's axis segment, else its
+    centre)."""
+    c0, c1, c2 = pos[0], pos[1], pos[2]
+    if kind == _CAPSULE:
+        s = (x0 - c0) * R[0, 2] + (x1 - c1) * R[1, 2] + (x2 - c2) * R[2, 2]
+        s = min(max(s, -size[1]), size[1])
+        c0, c1, c2 = c0 + s * R[0, 2], c1 + s * R[1, 2], c2 + s * R[2, 2]
+    return c0, c1, c2
+
+
+@njit(cache=True)
+def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, body_slot, rest,
+           normals, curvature, weights, edge):
+    """The apex rows of the curved patches (:meth:`mjbem.plugin.coupling.OrganCoupling._seat_apexes`).
+
+    Per body's curved patch (sphere, capsule, ellipsoid rows), the row whose point (now at
+    ``targets``) lies nearest its geom's core across the surface normal there is moved to the
+    apex: rest ``rest[p] + across - H |across|^2 n / 2``, line through the core, depth from
+    :func:`mjbem.plugin.kernels.interval1`. Returns ``req``, ``mdir`` (copies), the rows' rest
+    positions ``(c, 3)`` and whether a row moved."""
+    c = cand.shape[0]
+    req_out = req.copy()
+    m_out = mdir.copy()
+    positions = np.empty((c, 3))
+    for i in range(c):
+        for a in range(3):
+            positions[i, a] = rest[cand[i], a]
+    nb = 0
+    for i in range(c):
+        nb = max(nb, body_slot[cgeom[i]] + 1)
+    best = np.full(nb, -1)
+    best_off = np.full(nb, np.inf)
+    across = np.zeros((c, 3))
+    for i in range(c):
+        g = cgeom[i]
+        kind = geom_kind[g]
+        if kind != _SPHERE and kind != _CAPSULE and kind != _ELLIPSOID:
+            continue
+        p = cand[i]
+        k0, k1, k2 = _core(kind, geom_size[g], gpos[g], gmat[g], targets[i, 0], targets[i, 1],
+                           targets[i, 2])
+        w0, w1, w2 = k0 - targets[i, 0], k1 - targets[i, 1], k2 - targets[i, 2]
+        wn = w0 * normals[p, 0] + w1 * normals[p, 1] + w2 * normals[p, 2]
+        w0, w1, w2 = w0 - wn * normals[p, 0], w1 - wn * normals[p, 1], w2 - wn * normals[p, 2]
+        across[i, 0], across[i, 1], across[i, 2] = w0, w1, w2
+        off = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        q = body_slot[g]
+        if off < best_off[q]:
+            best_off[q] = off
+            best[q] = i
+    moved = False
+    for q in range(nb):
+        i = best[q]
+        if i < 0 or best_off[q] <= 1e-9 * edge:
+            continue
+        p = cand[i]
+        if weights[p, 0] == 0.0 and weights[p, 1] == 0.0 and weights[p, 2] == 0.0:
+            continue                                   # held
+        g = cgeom[i]
+        kind = geom_kind[g]
+        drop = 0.5 * curvature[p] * best_off[q] * best_off[q]
+        x0 = rest[p, 0] + across[i, 0] - drop * normals[p, 0]
+        x1 = rest[p, 1] + across[i, 1] - drop * normals[p, 1]
+        x2 = rest[p, 2] + across[i, 2] - drop * normals[p, 2]
+        n0 = x0 + targets[i, 0] - rest[p, 0]
+        n1 = x1 + targets[i, 1] - rest[p, 1]
+        n2 = x2 + targets[i, 2] - rest[p, 2]
+        k0, k1, k2 = _core(kind, geom_size[g], gpos[g], gmat[g], n0, n1, n2)
+        m0, m1, m2 = k0 - n0, k1 - n1, k2 - n2
+        length = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+        if not length > 0.0:
+            continue
+        m0, m1, m2 = m0 / length, m1 / length, m2 / length
+        lo, hi = interval1(kind, geom_size[g], gpos[g], gmat[g], x0, x1, x2, m0, m1, m2)
+        if lo != lo:
+            continue
+        req_out[i] = -lo
+        m_out[i, 0], m_out[i, 1], m_out[i, 2] = m0, m1, m2
+        positions[i, 0], positions[i, 1], positions[i, 2] = x0, x1, x2
+        moved = True
+    return req_out, m_out, positions, moved
 
 
 @njit(cache=True)

@@ -84,11 +84,12 @@ class ContactPoints:
         bary = np.r_[vbary, ebary, np.full((f, 3), 1.0 / 3.0)]
         return cls.from_mesh(vertices, faces, face, bary)
 
-    def onto(self, vertices, faces, reach: float) -> "ContactPoints":
+    def onto(self, vertices, faces, reach: float):
         """The points moved to their closest points on the surface ``(vertices, faces)`` (the
         organ's fine surface, its true shape) where that lies within ``reach`` (m) and the
         surface faces the same way there (normals within 60 degrees: not the other side of a
-        thin part); their faces, weights and normals kept.
+        thin part); their faces, weights and normals kept. Returns the moved points and the
+        surface's unit normals at them ``(p, 3)`` (the points' own where they did not move).
 
         The coarse mesh is a chord mesh of the fine surface: its vertices lie off it (the
         remesher keeps the volume: 0.14 mm outside on the shipped liver) and its edge midpoints
@@ -102,7 +103,7 @@ class ContactPoints:
         near = ((np.linalg.norm(closest - self.rest, axis=1) <= reach)
                 & (np.einsum("pk,pk->p", normals, self.normals) > 0.5))
         rest = np.where(near[:, None], closest, self.rest)
-        return dataclasses.replace(self, rest=rest)
+        return dataclasses.replace(self, rest=rest), np.where(near[:, None], normals, self.normals)
 
     def __len__(self) -> int:
         return len(self.rest)
