@@ -104,34 +104,36 @@ def test_liver_reference_converged():
     assert pairs == 4
 
 
-def _liver_ratios(deepest: bool):
-    """mjbem's force over the contact FEM's (the stored reference's finest level) per site and
-    radius, at the depths below 3 mm (``deepest`` False) or at 3 mm only."""
-    from mjbem.models import MODELS_DIR
+@pytest.fixture(scope="module")
+def liver_rows():
+    """mjbem's and the contact FEM's forces per site and radius
+    (:func:`mjbem.bench.contact.fem_rows`: the stored reference's finest level, the same
+    press; it checks that the stored press is the sites' one)."""
+    from mjbem.bench.contact import fem_rows
 
-    stored = cf.stored_reference()
+    return fem_rows()
+
+
+def _liver_ratios(rows, deepest: bool):
+    """mjbem's force over the contact FEM's per site and radius, at the depths below 3 mm
+    (``deepest`` False) or at 3 mm only."""
     out = {}
-    for site, (point, direction) in cf.liver_sites().items():
-        for R in cf.LIVER_RADII:
-            cases = [c for c in stored["cases"] if c["site"] == site and c["radius"] == R]
-            case = max(cases, key=lambda c: c["level"])
-            assert np.allclose(case["press_site"], point) and np.allclose(case["direction"], direction)
-            depths = np.asarray(case["depths"])
-            keep = depths >= 0.003 if deepest else depths < 0.003
-            if not keep.any():
-                continue
-            forces, _ = ref.press_sphere(MODELS_DIR / "liver", R, depths[keep], site=point,
-                                         direction=direction, steps=80, hold=20)
-            out[site, R] = forces / np.asarray(case["forces"])[keep]
+    for site, R, _, depths, forces, fem in rows:
+        depths = np.asarray(depths)
+        keep = depths >= 0.003 if deepest else depths < 0.003
+        if keep.any():
+            out[site, R] = np.asarray(forces)[keep] / fem[keep]
     return out
 
 
 @pytest.mark.slow
-def test_liver_press_within_ten_percent_of_the_contact_fem():
+def test_liver_press_within_ten_percent_of_the_contact_fem(liver_rows):
     # Issue 11's target: the physical contact at the default resolution within 10 % of the
     # contact FEM for both radii, both sites, every depth (the same sphere pose on the fine
     # surface, pushed along its inward normal). Measured: -4.0 % to +6.0 % to 2 mm.
-    for key, ratio in _liver_ratios(deepest=False).items():
+    ratios = _liver_ratios(liver_rows, deepest=False)
+    assert len(ratios) == 4
+    for key, ratio in ratios.items():
         assert np.all(np.abs(ratio - 1.0) < 0.10), (key, ratio)
 
 
@@ -139,6 +141,6 @@ def test_liver_press_within_ten_percent_of_the_contact_fem():
 @pytest.mark.xfail(strict=True, reason="a 10 mm sphere 3 mm deep at the dome (a 5.5 mm patch, "
                    "most of its force on one row) is 14 % above the contact FEM (the border 8.6 %); "
                    "the same press is 1.6 % above on the flat block")
-def test_liver_deep_wide_press_within_ten_percent_of_the_contact_fem():
-    for key, ratio in _liver_ratios(deepest=True).items():
+def test_liver_deep_wide_press_within_ten_percent_of_the_contact_fem(liver_rows):
+    for key, ratio in _liver_ratios(liver_rows, deepest=True).items():
         assert np.all(np.abs(ratio - 1.0) < 0.10), (key, ratio)

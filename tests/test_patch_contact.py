@@ -215,15 +215,13 @@ def test_sphere_force_does_not_depend_on_where_between_the_points_it_presses():
     # and the tissue's, not the mesh's. With the patch centred on the points it was 0.27-1.22 of
     # the corrected Hertz law; with its apex row (OrganCoupling._seat_apexes) 0.982-0.994
     # (measured): 3 % allowed (the layer factor's fit and the sphere against the paraboloid).
-    E, nu, R, h = 1.0, 0.48, 0.01, ref.BLOCK_SIZE[2]
-    depths = [0.0005, 0.001, 0.003]
-    for n in (600, 2400):
-        organ = ref.block_organ(n, nu, E)
-        for off in ((0.0, 0.0), (0.0011, 0.0007), (0.0023, -0.0012)):
-            forces, _ = ref.press_sphere(
-                organ, R, depths, site=lambda rest: np.array([off[0], off[1], rest[:, 2].max()]))
-            ratio = forces / ref.corrected_hertz(E, nu, R, np.asarray(depths), h)
-            assert np.all(np.abs(ratio - 1.0) < 0.03), (n, off, ratio)
+    # (mjbem.bench.contact.between_rows: nu 0.48, d 0.5 / 1 / 3 mm, the bench's table)
+    from mjbem.bench.contact import between_rows
+
+    rows = between_rows((600, 2400))
+    assert len(rows) == 6
+    for n, off, ratio in rows:
+        assert np.all(np.abs(ratio - 1.0) < 0.03), (n, off, ratio)
 
 
 def test_contact_points_lie_on_the_true_surface():

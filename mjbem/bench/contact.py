@@ -114,6 +114,11 @@ def fem_rows():
         for R in cf.LIVER_RADII:
             case = max((c for c in stored["cases"] if c["site"] == site and c["radius"] == R),
                        key=lambda c: c["level"])        # the finest level computed
+            if not (np.allclose(case["press_site"], point)
+                    and np.allclose(case["direction"], direction)):
+                raise ValueError(f"the stored contact FEM pressed {site} elsewhere than "
+                                 "contact_fem.liver_sites() does: rerun "
+                                 "python -m mjbem.reference.contact_fem --write")
             forces, _ = ref.press_sphere(MODELS_DIR / "liver", R, case["depths"], site=point,
                                          direction=direction, steps=80, hold=20)
             rows.append((site, R, case["level"], case["depths"], forces, np.asarray(case["forces"])))

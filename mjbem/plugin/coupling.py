@@ -263,15 +263,11 @@ class OrganCoupling:
             self._target_weights = np.tile([1.0, 0.0, 0.0], (p, 1))
         edge_max = float(np.max(np.linalg.norm(cv[cf] - cv[np.roll(cf, 1, axis=1)], axis=2)))
         fine = getattr(surfaces, "fine", None)
-        chord = np.einsum("pk,pka->pa", self._target_weights,
-                          (cv if self._refined else rest)[self._target_corners])
         #: (p, 3): the organ's surface normal at each contact point (its fine surface's)
         self._surface_normals = self.points.normals
         if fine is not None:  # the contact on the organ's true surface (ContactPoints.onto)
             self.points, self._surface_normals = self.points.onto(fine.vertices, fine.faces,
                                                                   0.25 * edge_max)
-        #: (p, 3) m: each contact point's rest less the blend of its corners' rest targets
-        self._point_offset = self.points.rest - chord
         self.contact = _check_contact(contact, organ)
         self.C = self._contact_compliance()
 
@@ -300,6 +296,8 @@ class OrganCoupling:
             model, self._geoms, self._geom_body, self.pos, self.rot, self.points, incidence,
             (self._target_corners, self._target_weights), self.C.held,
             cv if self._refined else rest, (cv, cf), edge_max)
+        #: (p, 3) m: each contact point's rest less the blend of its corners' rest targets
+        self._point_offset = self.detector.point_offset
         self.grasping = Grasping(self.instruments, self._geoms, self._geom_instrument,
                                  self._geom_body, grasp)
         self.wrenches = BodyWrenches(model, self.pos, self.rot)
@@ -329,6 +327,7 @@ class OrganCoupling:
         self._patch_radius = np.zeros(len(self.points))     # contact="patch": a per point, m
         self._patch_points = _EMPTY_INT                     # ... those with one
         self._patch_pairs = None                            # ... and its pairs behind the cached A
+        self._patch_pairs_at = None                         # ... and the rows' positions behind them
         self._grasp_masks = None                            # (gp, ginstr, geom mask, point mask)
         self.stats = {"candidates": 0, "active": 0, "grasped": 0, "iterations": 0,
                       "matrix_reused": False}
@@ -666,10 +665,10 @@ class OrganCoupling:
         0.98-0.99); its load stays on its point's face corners, the detector keeps the point's
         own line (:func:`mjbem.plugin.patch_kernels.apexes`). Returns ``req``, ``mdir``
         (copies) and the rows' rest positions (None when no row moved)."""
-        frames = self.detector.geom_frames()
         req, mdir, rest, moved = patch_kernels.apexes(
             cand, req, cgeom, mdir, self.point_targets(cand), self._geom_kind, self._geom_size,
-            self.detector.geom_positions(), frames, self._body_slot, self.points.rest,
+            self.detector.geom_positions(), self.detector.geom_frames(), self._body_slot,
+            self.points.rest,
             self._surface_normals, self._patch.curvature, self._patch.weights, self._patch.edge)
         return req, mdir, (rest if moved else None)
 
@@ -691,9 +690,15 @@ class OrganCoupling:
             self._forget_patches()
             return solve_contacts(A0, rhs, uni, G, warm=warm)
         pts = point[:nc]
-        if (apexes is not None or not self.stats["matrix_reused"] or self._patch_pairs is None
-                or self._patch_pairs.r.shape[0] != nc):
+        # the pairs are reused while the constraint set and the rows' positions (an apex row's
+        # moves with its tool) are those they were prepared for (a held press)
+        at = self._patch_pairs_at
+        if (not self.stats["matrix_reused"] or self._patch_pairs is None
+                or self._patch_pairs.r.shape[0] != nc
+                or (apexes is None) != (at is None)
+                or (apexes is not None and not np.array_equal(apexes, at))):
             self._patch_pairs = self._patch.prepare(pts, e[:nc], apexes)
+            self._patch_pairs_at = apexes
         kind, tool = self._static_law[0][cgeom], self._static_law[1][cgeom]
         oriented = np.flatnonzero(self._pushed_law[cgeom])
         if oriented.size:                    # boxes and cylinders: the face across the push

@@ -206,8 +206,11 @@ class ContactDetector:
         self._grid = RestGrid.build(grid_points, edge_max).as_tuple()
         corners, weights = target_map
         chord = np.einsum("pk,pka->pa", weights, np.asarray(grid_points, dtype=float)[corners])
+        #: (p, 3) m: each point's rest less the blend of its corners' rest targets (the points
+        #: lie on the organ's true surface, :meth:`mjbem.plugin.points.ContactPoints.onto`)
+        self.point_offset = np.ascontiguousarray(points.rest - chord)
         self._points = (incidence[0], incidence[1], corners, weights, points.rest, points.normals,
-                        np.ascontiguousarray(held), np.ascontiguousarray(points.rest - chord))
+                        np.ascontiguousarray(held), self.point_offset)
         self._surface = (np.ascontiguousarray(surface[0], dtype=float),
                          np.ascontiguousarray(surface[1], dtype=np.int64))
         cap = max(1, ng * npts)

@@ -308,7 +308,7 @@ class PatchCorrection:
             r, factor, coarse = patch_kernels.pairs(
                 points, e, self._rest, self._normals, self._corners, self.weights, *self.table,
                 self.edge, CUTOFF, TAPER_START, self.tangential, self.e_star)
-        else:  # the rows at ``positions (c, 3)`` (a patch's apex row, core_apexes)
+        else:  # the rows at ``positions (c, 3)`` (a patch's apex row, patch_kernels.apexes)
             r, factor, coarse = patch_kernels.pairs(
                 np.arange(len(points)), e, np.ascontiguousarray(positions, dtype=float),
                 self._normals[points], self._corners[points], self.weights[points], *self.table,

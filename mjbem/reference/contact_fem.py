@@ -200,20 +200,12 @@ class _Mortar:
 
     def __init__(self, mesh, mesh1, basis, free, press: SpherePress, max_depth: float):
         import scipy.sparse as sp
-        from skfem.quadrature import get_quadrature
-        from skfem.refdom import RefTri
 
         from mjbem.reference import fem
 
         points, dofs, opposite = fem._boundary_facets(mesh, mesh1, basis)
-        xq, wq = get_quadrature(RefTri, fem._INTORDER_TRACTION)
-        n, dxi, deta = fem._p2_triangle(xq[0], xq[1], derivatives=True)  # (q, 6)
+        xq, wq, n, x, normal_area = fem.facet_quadrature(points, opposite)
         psi = np.stack([1.0 - xq[0] - xq[1], xq[0], xq[1]], axis=1)  # (q, 3): the P1 hats
-        x = np.einsum("qa,fak->fqk", n, points)
-        normal_area = np.cross(np.einsum("qa,fak->fqk", dxi, points),
-                               np.einsum("qa,fak->fqk", deta, points))
-        outward = np.sign(np.einsum("fk,fk->f", normal_area[:, 0], fem._corner_mean(points) - opposite))
-        normal_area *= outward[:, None, None]
         p = np.asarray(press.direction)
         # Candidates: facets facing the sphere with a point it can reach by max_depth (with slack).
         facing = np.einsum("fqk,k->fq", normal_area, p).min(axis=1) < 0

@@ -1006,27 +1006,35 @@ def _traction_load(mesh, mesh1, basis, held, traction):
     evaluated at the mapped points, ``n dS = x_xi x x_eta``), which avoids inverting the
     isoparametric element maps.
     """
-    from skfem.quadrature import get_quadrature
-    from skfem.refdom import RefTri
-
     points, dofs, opposite = _boundary_facets(mesh, mesh1, basis)
     node_held = np.asarray(held(points.reshape(-1, 3)), dtype=bool).reshape(-1, 6)
     loaded = ~node_held.all(axis=1)  # a facet with any free node carries its traction
     points, dofs, opposite = points[loaded], dofs[loaded], opposite[loaded]
-    xq, wq = get_quadrature(RefTri, _INTORDER_TRACTION)
-    n, dxi, deta = _p2_triangle(xq[0], xq[1], derivatives=True)  # (q, 6)
-    x = np.einsum("qa,fak->fqk", n, points)
-    normal_area = np.cross(np.einsum("qa,fak->fqk", dxi, points),
-                           np.einsum("qa,fak->fqk", deta, points))
-    # Orient outwards: away from the vertex of the owning tetrahedron opposite the facet.
-    outward = np.sign(np.einsum("fk,fk->f", normal_area[:, 0], _corner_mean(points) - opposite))
-    normal_area *= outward[:, None, None]
+    xq, wq, n, x, normal_area = facet_quadrature(points, opposite)
     area = np.linalg.norm(normal_area, axis=-1)
     t = np.asarray(traction(x, normal_area / area[..., None]), dtype=float)  # (f, q, 3)
     local = np.einsum("fqk,qa,fq,q->fak", t, n, area, wq)  # (f, 6, 3)
     load = np.zeros(basis.N)
     np.add.at(load, dofs.ravel(), local.ravel())
     return load
+
+
+def facet_quadrature(points, opposite):
+    """The degree-6 rule on six-node boundary facets ``points (f, 6, 3)``: reference points
+    ``xq (2, q)`` and weights ``wq (q,)``, the P2 shape functions there ``(q, 6)``, the mapped
+    points ``(f, q, 3)`` and ``n dS = x_xi x x_eta (f, q, 3)`` oriented outwards (away from
+    ``opposite (f, 3)``, the owning tetrahedron's vertex opposite each facet)."""
+    from skfem.quadrature import get_quadrature
+    from skfem.refdom import RefTri
+
+    xq, wq = get_quadrature(RefTri, _INTORDER_TRACTION)
+    n, dxi, deta = _p2_triangle(xq[0], xq[1], derivatives=True)  # (q, 6)
+    x = np.einsum("qa,fak->fqk", n, points)
+    normal_area = np.cross(np.einsum("qa,fak->fqk", dxi, points),
+                           np.einsum("qa,fak->fqk", deta, points))
+    outward = np.sign(np.einsum("fk,fk->f", normal_area[:, 0], _corner_mean(points) - opposite))
+    normal_area *= outward[:, None, None]
+    return xq, wq, n, x, normal_area
 
 
 def _corner_mean(points):
