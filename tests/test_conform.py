@@ -67,6 +67,38 @@ def test_level_set_sign_is_the_rule():
         conform.level_set(x, n, [{"kind": "cone"}])
 
 
+def test_box_and_intersection_regions_are_their_definitions():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(4000, 3)) * 0.02
+    n = rng.normal(size=(4000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    c = np.array([0.01, -0.005, 0.0])
+    axes = np.array([[np.cos(0.4), np.sin(0.4), 0.0], [-np.sin(0.4), np.cos(0.4), 0.0], [0.0, 0.0, 1.0]])
+    half = np.array([0.02, 0.01, 0.015])
+    box = {"kind": "box", "centre": c.tolist(), "half_extents": half.tolist(), "axes": axes.tolist()}
+    local = (x - c) @ axes.T
+    in_box = np.all(np.abs(local) < half, axis=1)
+    assert 0.05 < in_box.mean() < 0.6        # the sample exercises both sides
+    np.testing.assert_array_equal(held_points(x, n, [box]), in_box)
+    # axis-aligned by default
+    plain = {"kind": "box", "centre": c.tolist(), "half_extents": half.tolist()}
+    np.testing.assert_array_equal(held_points(x, n, [plain]), np.all(np.abs(x - c) < half, axis=1))
+    # an intersection: the box, below a plane, facing +z; its level set's sign is the same
+    ball = {"kind": "ball", "centre": [0, 0, 0], "radius": 0.025}
+    below = {"kind": "halfspace", "point": [0, 0, 0.005], "direction": [0, 0, -1]}
+    both = {"kind": "intersection", "regions": [box, below, ball], "normal": [0, 0, 1], "min_cos": 0.1}
+    expected = in_box & (x[:, 2] < 0.005) & (np.linalg.norm(x, axis=1) < 0.025) & (n[:, 2] > 0.1)
+    assert expected.sum() > 20
+    np.testing.assert_array_equal(held_points(x, n, [both]), expected)
+    np.testing.assert_array_equal(conform.level_set(x, n, [both]) < 0, expected)
+    with pytest.raises(ValueError, match="half_extents"):
+        held_points(x, n, [{"kind": "box", "centre": [0, 0, 0], "half_extents": [0.01, -0.01, 0.01]}])
+    with pytest.raises(ValueError, match="intersection needs"):
+        held_points(x, n, [{"kind": "intersection", "regions": []}])
+    with pytest.raises(ValueError, match="non-empty list"):
+        held_points(x, n, box)
+
+
 def test_conforming_mesh_follows_the_cap(fine, coarse):
     fv, ff = fine
     # Graded as on the clamped benchmark: boundary edges 0.3 h0, growing by 1 per unit distance.

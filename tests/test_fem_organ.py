@@ -6,22 +6,21 @@ Tolerances, and why:
   on the fine surface (1-2 mm edges, Gaussian width 20 mm) matches a 4x finer quadrature to
   1e-6 relative; the 1200-vertex coarse surface, a different polyhedron, to 2 %.
 - The quick FEM reference (levels 0 and 1: uniform 600- and 1000-vertex FEM surfaces, no grading)
-  is finite and converging: the change between them is below 8 % (measured 6.0 % on the kidney,
+  is finite and converging: the change between them is below 8 % (measured 2.4 % on the kidney,
   1.3 % on the liver, at the stored coarse vertices), and the
   graded default level is within ~0.3 % of a much finer solution (docstring of
   mjbem.reference.organ_patch.reference_displacement).
 - BEM at ~800 coarse vertices of the kidney against the quick reference (level 1), on the
   conforming mesh (``coarse_surface(800)``, mjbem.surfaces.conform: edges follow the held region's
   boundary, held = on it or inside by the fine surface's normals, as the FEM decides): measured
-  7.0 % (6.3 % against the default level 2; 3.3-4.1 % at 1200 vertices). On the plain
-  vertex-held mesh (``conforming=False``) it was 12.5 % (12.2 %) with the traction split at the
-  held edge: there the held region's edge lies up to half an edge from the true boundary (a
-  staircase), and the kidney's posterior rule (normal within 26 degrees of -z on a nearly flat
-  surface) is very sensitive to the coarse normals; without the split (the default on such an
-  edge, ``held_edge="auto"``) 7.2 %. Asserted: below the goal's 5 % at 1200 vertices carried to
-  800 at first order, plus the quick reference's own uncertainty (the change between its levels
-  0 and 1, computed in the test), for the conforming mesh and the plain one without the split;
-  and the conforming mesh at least 1.3x closer than the plain one with it.
+  5.3 % (5.0 % against the default level 2). On the plain vertex-held mesh
+  (``conforming=False``) it is 9.0 % (9.1 %) with the traction split at the held edge: there the
+  held region's edge lies up to half an edge from the true boundary (a staircase); without the
+  split (the default on such an edge, ``held_edge="auto"``) 4.9 % (4.6 %). Asserted: below the
+  goal's 5 % at 1200 vertices carried to 800 at first order, plus the quick reference's own
+  uncertainty (the change between its levels 0 and 1, computed in the test), for the conforming
+  mesh and the plain one without the split; and the plain mesh with the split at least 1.3x
+  further off than the conforming one.
 """
 
 from __future__ import annotations
@@ -150,7 +149,7 @@ def test_bem_on_the_kidney_against_the_quick_reference(kidney, quick_solutions):
     # off the true boundary, a staircase: with the traction split made for conforming meshes it
     # is much further off (1.3x: a clear margin over the noise of one remeshing, well below the
     # gap the module docstring reports); without it (held_edge="auto" on a staircase edge,
-    # mjbem.bem.operator) it meets the same bound (measured 7.2 % against the conforming 7.4 %).
+    # mjbem.bem.operator) it meets the same bound (measured 4.9 % against the conforming 5.3 %).
     pv, pf, pfixed = kidney.coarse_surface(800, conforming=False)
     pforces = kidney.nodal_forces(pv, pf, pfixed)
     pref = quick_solutions[1].displacement(pv)
@@ -158,3 +157,32 @@ def test_bem_on_the_kidney_against_the_quick_reference(kidney, quick_solutions):
     auto = Compliance.build(pv, pf, pfixed, 1.0, 0.3).displacement(pforces)
     assert relative_l2(split, pref, ~pfixed) > 1.3 * error
     assert relative_l2(auto, pref, ~pfixed) < bound
+
+
+@pytest.mark.slow  # the kidney's FEM at level 2 for two nu, BEM builds up to 2459 vertices: ~3-4 min
+@pytest.mark.parametrize("nu", [0.3, 0.5])
+def test_shipped_kidney_converges_with_the_singular_clamp_edge(kidney, nu):
+    """The shipped pipeline's conforming meshes (``models.load(..., coarse_vertices=n)``) against
+    the default FEM level (within ~0.5 % of finer levels; module docstring of
+    mjbem.reference.organ_patch). With the clamp edge's singular reaction (mjbem.bem.clamp, the
+    default on these meshes) measured 2.0 / 1.1 % (nu 0.3) and 2.0 / 1.4 % (0.5) at 1191 / 2459
+    vertices, about half what linear traction on the same meshes gives (4.1 / 2.8 % and
+    4.4 / 3.2 % on their unshifted versions). Asserted: the issue's targets (3 % at ~1200
+    vertices, 2 % at ~2500), the error falling with the edge at least as h^0.8 between them
+    (measured h^1.6 and h^1.0), and the linear basis at least 1.5x further off at 2459 vertices.
+    """
+    from mjbem.bem.operator import Compliance
+
+    errors, linear, spacing = [], [], []
+    for n in (1200, 2500):
+        v, f, fixed = kidney.coarse_surface(n)
+        forces = kidney.nodal_forces(v, f, fixed)
+        reference = fo.reference_displacement(kidney, nu, v, 1.0)
+        for mode, out in (("auto", errors), ("split", linear)):
+            u = Compliance.build(v, f, fixed, 1.0, nu, held_edge=mode, cache=False).displacement(forces)
+            out.append(relative_l2(u, reference, ~fixed))
+        spacing.append(1.0 / np.sqrt(len(v)))
+    rate = np.log(errors[0] / errors[1]) / np.log(spacing[0] / spacing[1])
+    assert errors[0] < 0.03 and errors[1] < 0.02, errors
+    assert rate > 0.8, (rate, errors)
+    assert linear[1] > 1.5 * errors[1], (linear, errors)

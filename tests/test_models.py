@@ -59,13 +59,13 @@ def test_shipped_model(name):
     folder = models.MODELS_DIR / name
     meta = json.loads((folder / "organ.json").read_text())
     _check_meta(meta)
-    assert meta["small"] is False and meta["coarse"]["n_vertices"] == SHIPPED[name]
+    assert meta["small"] is False and abs(meta["coarse"]["n_vertices"] - SHIPPED[name]) <= 0.08 * SHIPPED[name]
     assert meta["coarse"]["min_angle_deg"] > 30.0
     with np.load(folder / "surfaces.npz") as data:
         fv, ff, cv, cf = (data[k] for k in ("fine_vertices", "fine_faces", "coarse_vertices", "coarse_faces"))
     check_surface(fv, ff.astype(np.int64))
     check_surface(cv, cf.astype(np.int64))
-    assert len(cv) == SHIPPED[name] and len(fv) > 10 * len(cv)
+    assert len(cv) == meta["coarse"]["n_vertices"] and len(fv) > 10 * len(cv)
     # The stored fixed vertices are the geometric rule evaluated on the stored mesh.
     held = models.fixed_vertices(cv, cf, meta["fixed"]["rule"])
     assert np.flatnonzero(held).tolist() == meta["fixed"]["vertices"]
@@ -121,11 +121,11 @@ def test_liver_render_map_is_bounded_and_rigid():
 
 def test_load_shipped_and_other_resolution():
     kidney = models.load("kidney")
-    assert kidney.surfaces.coarse_quality.n_vertices == 800
+    assert kidney.surfaces.coarse_quality.n_vertices == kidney.meta["coarse"]["n_vertices"]
     assert kidney.fixed.sum() == kidney.meta["fixed"]["count"]
     coarse = models.load("kidney", coarse_vertices=150)  # rebuilt from the stored volume
-    assert coarse.surfaces.coarse_quality.n_vertices == 150
-    assert 0 < coarse.fixed.sum() < 0.5 * 150
+    assert abs(coarse.surfaces.coarse_quality.n_vertices - 150) <= 0.08 * 150   # conforming: within 8 %
+    assert 0 < coarse.fixed.sum() < 0.65 * 150   # a third of the area and the boundary curve's vertices
 
 
 def test_fixed_rule_kinds():
@@ -186,13 +186,34 @@ def test_models_dir_is_the_source_folder_in_a_checkout():
     assert (models.MODELS_DIR / "scenes" / "liver.xml").is_file()
 
 
-def test_held_points_matches_fixed_vertices_and_checks_shapes():
-    m = models.load("kidney")
-    from mjbem.surfaces.quality import vertex_normals as _vertex_normals
+def _assert_held_conforms(model):
+    """A conforming mesh's held set: every vertex the rule holds at its closest fine-surface
+    point (with the fine normals, as the FEM decides), and the vertices on the region's boundary
+    curve (on both held and free faces); no vertex the rule leaves free is held."""
+    from mjbem.surfaces.projector import Projector as _Projector
 
-    v, f = m.surfaces.coarse.vertices, m.surfaces.coarse.faces
-    held = models.held_points(v, _vertex_normals(v, f), m.meta["fixed"]["rule"])
-    assert np.array_equal(held, m.fixed)
+    fine, coarse = model.surfaces.fine, model.surfaces.coarse
+    v, f = np.asarray(coarse.vertices), np.asarray(coarse.faces)
+    x, n = _Projector(np.asarray(fine.vertices), np.asarray(fine.faces)).project(v)
+    inside = models.held_points(x, n / np.linalg.norm(n, axis=1, keepdims=True), model.meta["fixed"]["rule"])
+    held_face = model.fixed[f].all(axis=1)
+    on_curve = np.zeros(len(v), bool)
+    on_curve[f[held_face].ravel()] = True
+    on_free = np.zeros(len(v), bool)
+    on_free[f[~held_face].ravel()] = True
+    on_curve &= on_free
+    assert np.array_equal(model.fixed & ~on_curve, inside & ~on_curve)
+    assert not (inside & ~model.fixed).any()
+    assert 0 < model.fixed.sum() < len(v)
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_other_resolutions_conform_and_held_points_checks_shapes(name):
+    # a rebuilt resolution conforms to the held rule by default (a few seconds a mesh)
+    m = models.load(name, coarse_vertices=300)
+    assert m.surfaces.coarse_quality.min_angle_deg > 10.0     # cut triangles: ~12 degrees
+    _assert_held_conforms(m)
+    v = m.surfaces.coarse.vertices
     with pytest.raises(ValueError, match=r"\(m, 3\)"):
         models.held_points(v, v[:-1], m.meta["fixed"]["rule"])
 

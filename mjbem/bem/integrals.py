@@ -21,7 +21,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["far_field", "pair_integrals"]
+__all__ = ["far_field", "pair_integrals", "displacement_pairs"]
 
 _JIT = dict(cache=True, fastmath=False, nogil=True)
 
@@ -151,3 +151,50 @@ def pair_integrals(vertices, faces, corner_node, normals, areas, point, face, ba
                         G[3 * i + l, 3 * m + k] += w * U[l, k]
                         if not (skip_first_traction and a == 0):
                             H[3 * i + l, 3 * j + k] += w * T[l, k]
+
+
+@numba.njit(parallel=True, **_JIT)
+def displacement_pairs(sources, pair_ptr, pair_face, nodes, points, weights, nu, G):
+    """Add listed (collocation point, face) pairs of the displacement kernel only, each face with
+    its own points and per-corner weights (a weighted shape function: the clamp edge's,
+    :mod:`mjbem.bem.clamp`).
+
+    Parameters
+    ----------
+    sources : (c, 3) float
+        Collocation points (m): row block ``i`` of ``G``.
+    pair_ptr : (c + 1,) int, pair_face : (s,) int
+        CSR list of the faces (rows of ``nodes``, ``points``, ``weights``) of each point.
+    nodes : (e, 3) int
+        Traction node (column block of ``G``) of each face corner.
+    points : (e, q, 3) float
+        Quadrature points on each face (m).
+    weights : (e, q, 3) float
+        Weight of each point for each corner's shape function (m^2).
+    nu : float
+    G : (3 c, 3 m) float
+        Accumulated in place (mu = 1).
+    """
+    n = sources.shape[0]
+    nq = points.shape[1]
+    for i in numba.prange(n):
+        U = np.empty((3, 3))
+        T = np.empty((3, 3))
+        total = np.empty((3, 3, 3))
+        x0, x1, x2 = sources[i, 0], sources[i, 1], sources[i, 2]
+        for s in range(pair_ptr[i], pair_ptr[i + 1]):
+            e = pair_face[s]
+            total[:] = 0.0
+            for q in range(nq):
+                _kernels(points[e, q, 0] - x0, points[e, q, 1] - x1, points[e, q, 2] - x2,
+                         0.0, 0.0, 1.0, nu, U, T)
+                for a in range(3):
+                    w = weights[e, q, a]
+                    for l in range(3):
+                        for k in range(3):
+                            total[a, l, k] += w * U[l, k]
+            for a in range(3):
+                m = nodes[e, a]
+                for l in range(3):
+                    for k in range(3):
+                        G[3 * i + l, 3 * m + k] += total[a, l, k]

@@ -11,6 +11,11 @@ side (zero for the compliance, whose loads are forces on free vertices). Without
 reaction is smeared over the free faces along the clamp edge, which roughly doubles the error
 there (see ``shared/DESIGN.md``).
 
+On the held side the reaction is singular as ``r^(-1/2)`` at the edge; on a mesh that follows
+the edge the held faces along it carry that singularity in their basis (:mod:`mjbem.bem.clamp`,
+``held_edge="singular"``): on the kidney's conforming meshes at 611 / 1191 / 2459 vertices the
+error against the organ FEM goes from 5.6 / 4.1 / 2.8 % (linear, split) to 3.5 / 2.2 / 1.2 %.
+
 The split needs a held region whose boundary the mesh follows (a conforming mesh,
 :mod:`mjbem.surfaces.conform`). A held set that is a vertex mask on a mesh that does not follow
 it has a staircase boundary, and there the split hurts: on the organ-like clamp benchmark at 1212
@@ -18,8 +23,8 @@ vertices (``mjbem.reference.fem.ClampPatchProblem``, plain mesh) the error again
 6.8 % with the split and 1.7 % without; on the liver's own vertex-held mesh at 1200 vertices
 6.8 / 5.7 % against 1.8 / 1.8 % (nu 0.3 / 0.49); on the conforming mesh the split halves the
 error (1.7 % against 3.4 %). ``held_edge="auto"`` (the default of :func:`solve_mixed` and
-:meth:`Compliance.build`) therefore splits only along a smooth boundary
-(:func:`held_edge_is_smooth`: its mean turning angle below :data:`SMOOTH_EDGE_TURN`).
+:meth:`Compliance.build`) therefore splits, with the singular reaction, only along a smooth
+boundary (:func:`held_edge_is_smooth`: its mean turning angle below :data:`SMOOTH_EDGE_TURN`).
 
 Collocating the Somigliana identity at every vertex ``i`` gives ``H u = G t`` with
 
@@ -57,9 +62,7 @@ import scipy.linalg
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from mjbem.bem import integrals
-
-from mjbem.bem import quadrature
+from mjbem.bem import clamp, integrals, quadrature
 from mjbem.bem.kelvin import shear_modulus
 from mjbem.checks import check_material
 from mjbem.constants import TINY
@@ -69,9 +72,11 @@ __all__ = ["solve_mixed", "Compliance", "assemble", "METHOD_VERSION", "HELD_EDGE
 
 #: Bumped whenever the discretisation changes: part of the cache key of precomputed operators.
 METHOD_VERSION = "vertex-collocation-linear-split-edge/1"
-#: Treatments of the held region's edge: ``split`` (two tractions at its vertices), ``plain``
-#: (one), ``auto`` (split where the edge is smooth: :func:`held_edge_is_smooth`).
-HELD_EDGES = ("auto", "split", "plain")
+#: Treatments of the held region's edge: ``singular`` (split, and the reaction singular as
+#: ``r^(-1/2)`` on the held faces along it: :mod:`mjbem.bem.clamp`), ``split`` (two linear
+#: tractions at its vertices), ``plain`` (one), ``auto`` (``singular`` where the edge is smooth,
+#: :func:`held_edge_is_smooth`, ``plain`` elsewhere).
+HELD_EDGES = ("auto", "singular", "split", "plain")
 #: Mean turning angle (degrees) of the held region's boundary below which it counts as smooth:
 #: measured 4-5 deg on meshes that conform to a held plane, 40-60 deg on vertex masks (staircase
 #: boundaries: the shipped liver 40, the kidney 48, the clamp benchmark's plain mesh 41).
@@ -155,12 +160,22 @@ def held_edge_is_smooth(vertices, faces, fixed) -> bool:
     return not turns or float(np.mean(turns)) < SMOOTH_EDGE_TURN
 
 
-def _split_edge(vertices, faces, fixed, held_edge: str) -> bool:
+def _edge_mode(vertices, faces, fixed, held_edge: str) -> str:
+    """The held edge's treatment, ``auto`` resolved: ``"singular"``, ``"split"`` or ``"plain"``."""
     if held_edge not in HELD_EDGES:
         raise ValueError(f"held_edge must be one of {HELD_EDGES}; got {held_edge!r}")
     if held_edge == "auto":
-        return held_edge_is_smooth(vertices, faces, fixed)
-    return held_edge == "split"
+        return "singular" if held_edge_is_smooth(vertices, faces, fixed) else "plain"
+    return held_edge
+
+
+def _edge_discretisation(faces, fixed, mode: str):
+    """``(corner_node, edge, singular_corners)`` of a resolved held-edge treatment: the traction
+    nodes (:func:`traction_nodes`) and the held faces along the edge whose traction is singular
+    (:func:`mjbem.bem.clamp.edge_faces`; None unless ``mode == "singular"``)."""
+    corner_node, edge = traction_nodes(faces, fixed, mode != "plain")
+    singular = clamp.edge_faces(faces, fixed) if mode == "singular" else None
+    return corner_node, edge, singular
 
 
 def traction_nodes(faces: np.ndarray, fixed: np.ndarray, split: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -213,6 +228,7 @@ def assemble(
     poisson_ratio: float,
     corner_node: np.ndarray | None = None,
     progress=None,
+    singular_corners: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The BEM matrices ``H`` and ``G`` for a unit shear modulus.
 
@@ -226,6 +242,10 @@ def assemble(
         Traction node of each face corner (:func:`traction_nodes`); default the corner's vertex.
     progress : callable(k), optional
         Called with the number of collocation points done, as assembly proceeds.
+    singular_corners : (k, 3) int, optional
+        Held faces along the held region's edge whose traction is singular there
+        (:func:`mjbem.bem.clamp.edge_faces`); their corners' columns of ``G`` integrate that
+        basis (:func:`mjbem.bem.clamp.add_singular_traction`).
 
     Returns
     -------
@@ -247,6 +267,8 @@ def assemble(
     _assemble_far(surface, corner_node, poisson_ratio, near, H, G, progress)
     _add_near(surface, corner_node, poisson_ratio, near, H, G)
     _add_singular(surface, corner_node, poisson_ratio, H, G)
+    if singular_corners is not None:
+        clamp.add_singular_traction(vertices, singular_corners, poisson_ratio, G)
     _rigid_body_diagonal(H)
     return H, G
 
@@ -406,15 +428,18 @@ def solve_mixed(vertices, faces, fixed, u_fixed, t_free, young_modulus, poisson_
         Young's modulus E > 0 (Pa).
     poisson_ratio : float
         Poisson ratio in (-1, 0.5]; 0.5 (incompressible) included.
-    held_edge : {"auto", "split", "plain"}
-        The held region's edge (module docstring): split where it is smooth (default).
+    held_edge : {"auto", "singular", "split", "plain"}
+        The held region's edge (module docstring): split, with the singular reaction, where it
+        is smooth (default).
 
     Returns
     -------
     u : (n, 3) float
         Displacement (m): ``u_fixed`` on fixed rows, the solution on free rows.
     t : (n, 3) float
-        Traction (Pa): the reaction (held side) on fixed rows, ``t_free`` on free rows.
+        Traction (Pa): the reaction (held side) on fixed rows, ``t_free`` on free rows. With the
+        singular edge these are the nodal coefficients of :mod:`mjbem.bem.clamp`'s basis on the
+        faces along the edge (the traction there is ``sum t_j phi_j / sqrt(phi_c)``).
     """
     from mjbem.surfaces.meshcheck import as_points
 
@@ -423,9 +448,10 @@ def solve_mixed(vertices, faces, fixed, u_fixed, t_free, young_modulus, poisson_
     u_fixed = _rows(as_points, "u_fixed", u_fixed, n, fixed)
     t_given = np.asarray(t_free, dtype=float)
     t_free = _rows(as_points, "t_free", t_free, n, ~fixed)
-    corner_node, edge = traction_nodes(faces, fixed, _split_edge(vertices, faces, fixed, held_edge))
+    mode = _edge_mode(vertices, faces, fixed, held_edge)
+    corner_node, edge, singular = _edge_discretisation(faces, fixed, mode)
     t_edge = np.nan_to_num(t_given[edge], nan=0.0, posinf=0.0, neginf=0.0)
-    H, G = assemble(vertices, faces, nu, corner_node)
+    H, G = assemble(vertices, faces, nu, corner_node, singular_corners=singular)
     mu = shear_modulus(E, nu)
     # With G for mu = 1 the unknowns are u and t / mu.
     tau = np.zeros((n + len(edge), 3))
@@ -524,24 +550,27 @@ class Compliance:
             Load from and store to the on-disk cache (:mod:`mjbem.bem.cache`); the key covers the
             mesh, the fixed set, ``nu``, the held edge's treatment and :data:`METHOD_VERSION`,
             not ``E``.
-        held_edge : {"auto", "split", "plain"}
-            The held region's edge (module docstring): split where it is smooth (default).
+        held_edge : {"auto", "singular", "split", "plain"}
+            The held region's edge (module docstring): split, with the singular reaction, where
+            it is smooth (default).
 
         Returns
         -------
         Compliance
         """
         vertices, faces, fixed, E, nu = _validated(vertices, faces, fixed, young_modulus, poisson_ratio)
-        split = _split_edge(vertices, faces, fixed, held_edge)
+        mode = _edge_mode(vertices, faces, fixed, held_edge)
         key = None
         if cache:
             from mjbem.bem import cache as disk
 
-            edge = () if split else ("plain held edge",)    # split operators keep their keys
+            # split operators keep their keys
+            edge = {"split": (), "plain": ("plain held edge",),
+                    "singular": ("singular held edge", clamp.VERSION)}[mode]
             key = disk.cache_key("compliance", METHOD_VERSION, STORAGE_VERSION, vertices, faces, fixed,
                                  float(nu), *edge)
-        unit, timings = _cached(key, lambda: _unit_compliance(vertices, faces, fixed, nu, split),
-                                {"n": len(vertices), "nu": float(nu), "split": split})
+        unit, timings = _cached(key, lambda: _unit_compliance(vertices, faces, fixed, nu, mode),
+                                {"n": len(vertices), "nu": float(nu), "held_edge": mode})
         compliance = cls(vertices, faces, fixed, unit, E, nu)
         compliance.timings = timings
         compliance.cache_key = key
@@ -725,7 +754,7 @@ def _cached(key, compute, meta):
     return (hit[0]["unit"] if hit is not None else unit), timings
 
 
-def _unit_compliance(vertices, faces, fixed, nu, split=True):
+def _unit_compliance(vertices, faces, fixed, nu, mode="split"):
     """``Xi^T`` for E = 1 Pa and the precompute timings.
 
     Returns
@@ -740,10 +769,11 @@ def _unit_compliance(vertices, faces, fixed, nu, split=True):
     from mjbem.progress import Progress
 
     n = len(vertices)
-    corner_node, _ = traction_nodes(faces, fixed, split)
+    corner_node, _, singular = _edge_discretisation(faces, fixed, mode)
     with Progress("BEM precompute", n + 2) as bar:
         start = time.perf_counter()
-        H, G = assemble(vertices, faces, nu, corner_node, progress=bar.advance)
+        H, G = assemble(vertices, faces, nu, corner_node, progress=bar.advance,
+                        singular_corners=singular)
         assembled = time.perf_counter()
         free = ~fixed
         dof_free = np.repeat(free, 3)

@@ -32,11 +32,11 @@ from typing import Callable
 import numpy as np
 
 from mjbem.organ.folder import quality_dict as _quality_dict
+from mjbem.surfaces.held import fixed_vertices
 from mjbem.organ.folder import sizes_table, write_model_folder
 from mjbem.organ.loader import FORMAT_VERSION, MODELS_DIR
 from mjbem.organ.material import PRESETS
 from mjbem.surfaces import build as _surfaces
-from mjbem.surfaces.held import fixed_vertices
 
 __all__ = ["ORGANS", "OrganSpec", "synthetic_volume", "liver_field", "kidney_field", "build", "main"]
 
@@ -146,7 +146,7 @@ class OrganSpec:
         ``young_modulus`` (Pa), ``poisson_ratio``, ``density`` (kg/m^3), and the
         :class:`mjbem.organ.material.Material` preset name.
     fixed_rule : list of dict
-        Geometric rule of the held region (see :func:`fixed_vertices`).
+        Geometric rule of the held region (see :func:`mjbem.surfaces.held.held_points`).
     fixed_description : str
     summary : str
         What the model approximates (for README.md).
@@ -221,13 +221,14 @@ _KIDNEY = OrganSpec(
     fixed_rule=[
         {"kind": "ball", "centre": [-0.03, 0.0, 0.003], "radius": 0.02,
          "name": "renal hilum (renal artery, vein and ureter)"},
-        {"kind": "halfspace", "point": [0.0, 0.0, 0.0], "direction": [0.0, 0.0, -1.0],
-         "normal": [0.0, 0.0, -1.0], "min_cos": 0.9,
+        {"kind": "halfspace", "point": [0.0, 0.0, -0.010], "direction": [0.0, 0.0, -1.0],
          "name": "posterior surface (lies on psoas and quadratus lumborum)"},
     ],
     fixed_description=(
         "held at its hilum (vessels and ureter) and on its posterior surface, which lies on the "
-        "posterior abdominal wall muscles"
+        "posterior abdominal wall muscles: the surface behind the coronal plane 10 mm posterior "
+        "of the kidney's centre (a third of its area; a plane, so the region's edge is one smooth "
+        "curve, not the ragged one a normal condition on the surface's normals gives)"
     ),
     summary=(
         "An adult left kidney: a bean about 11 x 6 x 3 cm (supero-inferior x medio-lateral x "
@@ -374,7 +375,10 @@ density = {meta['material']['density']:g} kg/m^3 (`mjbem.Material.{meta['materia
 
 The organ is {spec.fixed_description}: {meta['fixed']['count']} of {coarse['n_vertices']} coarse
 vertices, listed in `organ.json` (`fixed.vertices`) and given there as a geometric rule
-(`fixed.rule`, evaluated by `mjbem.surfaces.held.fixed_vertices` on any resolution):
+(`fixed.rule`, `mjbem.surfaces.held.held_points`), held where the rule selects the stored mesh's
+vertices. `mjbem.models.load(name, coarse_vertices=N)` builds other resolutions with edges along the
+region's boundary (`mjbem.surfaces.conform.conforming_mesh`), as `conform_held=True` does at this
+one.
 
 {rules}
 

@@ -28,8 +28,9 @@ Held region
     ``mjbem.models.load(DIR, coarse_vertices=n)`` recomputes it at any resolution.
 
     ``--held-rule RULE``: a geometric rule, JSON text or a ``.json`` file, in the format of
-    :func:`mjbem.surfaces.held.held_points` (a region or a list of regions: ``halfspace``,
-    ``ball``, ``slab``, ``all``, each optionally with a ``normal`` cone), in the organ frame
+    :func:`mjbem.surfaces.held.held_points` (a region or a list of regions, their union: ``halfspace``,
+    ``ball``, ``slab``, ``box``, ``intersection`` of regions, ``all``, each optionally with a
+    ``normal`` cone), in the organ frame
     above (metres). Stored as ``fixed.rule``, as for the shipped models.
 
 Material
@@ -57,8 +58,8 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from mjbem.organ.folder import FILES, quality_dict, sizes_table, write_model_folder
-from mjbem.organ.loader import FORMAT_VERSION, fixed_vertices, held_points
-from mjbem.surfaces.held import held_near_label, rim_voxels, voxel_distance
+from mjbem.organ.loader import FORMAT_VERSION, fixed_vertices
+from mjbem.surfaces.held import check_rule, held_near_label, rim_voxels, voxel_distance
 from mjbem.organ.material import PRESETS, Material
 from mjbem.surfaces import from_volume, read_volume
 
@@ -125,21 +126,7 @@ def parse_rule(rule) -> list:
                              f"{text[:80]!r}") from None
     if isinstance(rule, dict):
         rule = [rule]
-    if not isinstance(rule, list) or not rule or not all(isinstance(r, dict) and "kind" in r for r in rule):
-        raise ValueError("the held rule must be a region or a non-empty list of regions, each a JSON "
-                         f"object with a \"kind\" (halfspace, ball, slab, all); got {rule!r}")
-    try:   # every region's parameters, checked before the (seconds of) surface building
-        held_points(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), rule)
-    except KeyError as exc:
-        raise ValueError(f"a region of the held rule lacks {exc.args[0]!r} (see "
-                         "mjbem.surfaces.held.held_points)") from None
-    except (TypeError, IndexError, ValueError) as exc:
-        if str(exc).startswith("unknown"):
-            raise
-        raise ValueError(f"the held rule has a bad parameter ({exc}): centre, point, direction and normal "
-                         "are 3 numbers, radius, half_width and min_cos one (see "
-                         "mjbem.surfaces.held.held_points)") from None
-    return rule
+    return check_rule(rule)
 
 
 def _material(young_modulus, poisson_ratio, density, preset=DEFAULT_PRESET) -> dict:
@@ -433,8 +420,8 @@ def _parser() -> argparse.ArgumentParser:
                       help="hold the organ's surface that touches label H (a support, a ligament)")
     held.add_argument("--held-rule", metavar="RULE",
                       help="hold where a geometric rule selects: JSON text or a .json file "
-                           "(mjbem.surfaces.held.held_points: halfspace, ball, slab, all, optional normal "
-                           "cone), organ frame: x left, y superior, z anterior, m, origin at the centre of "
+                           "(mjbem.surfaces.held.held_points: the union of halfspace, ball, slab, box, "
+                           "intersection or all regions, optional normal cone), organ frame: x left, y superior, z anterior, m, origin at the centre of "
                            "the organ's bounding box")
     parser.add_argument("--out", required=True, metavar="DIR", help="the model folder to write")
     parser.add_argument("--coarse-vertices", type=int, default=DEFAULT_COARSE_VERTICES, metavar="N",

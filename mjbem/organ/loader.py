@@ -76,7 +76,7 @@ def _held(meta, surf, volume):
     return fixed_vertices(surf.coarse.vertices, surf.coarse.faces, fixed["rule"])
 
 def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: float = 1.0,
-         seed: int = 0, root=None, conform_held: bool = False) -> OrganModel:
+         seed: int = 0, root=None, conform_held: bool | None = None) -> OrganModel:
     """Read an organ model folder.
 
     Parameters
@@ -93,11 +93,15 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
         Particle sampling seed.
     root : path, optional
         Folder holding the organ folders; default :data:`MODELS_DIR`.
-    conform_held : bool
-        Replace the coarse mesh by one of about the same vertex count whose edges follow the
-        fixed region's boundary (:func:`mjbem.surfaces.conform.conforming_mesh`), held = on the boundary
-        or inside by the fine surface's normals (seconds). Default False: the stored (or
-        rebuilt) mesh, held where the rule selects its vertices.
+    conform_held : bool, optional
+        Whether the coarse mesh conforms to the held region's boundary
+        (:func:`mjbem.surfaces.conform.conforming_mesh`: edges along the boundary, held = on it or
+        inside; the BEM then carries the clamp edge's singular reaction, :mod:`mjbem.bem.clamp`).
+        Default: the stored mesh as stored at the stored resolution; a rebuilt one conforms
+        for an organ held by a geometric rule (``fixed.rule``) and not for one held by a label
+        (vertex-held: the vertices within the label's distance). True: conforming at the
+        stored resolution too (rebuilt unless stored so); False: a plain mesh held where the
+        rule selects its vertices.
 
     Returns
     -------
@@ -111,8 +115,19 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
             f"no organ model at {folder}: build it with `python -m mjbem.models --out {folder.parent}`"
         )
     meta = json.loads((folder / "organ.json").read_text())
+    rule = meta["fixed"].get("rule")
+    if conform_held and rule is None:
+        raise ValueError(f"conform_held needs a geometric held rule; {meta['name']} is held by "
+                         f"{meta['fixed'].get('kind', 'its vertex list')} (fixed.description: "
+                         f"{meta['fixed'].get('description')!r})")
     stored = int(meta["coarse"]["n_vertices"])
-    if coarse_vertices is None or int(coarse_vertices) == stored:
+    stored_conforms = bool(meta["coarse"].get("conforming", False))
+    at_stored = coarse_vertices is None or int(coarse_vertices) == stored
+    if conform_held is None:
+        conform = stored_conforms if at_stored else rule is not None
+    else:
+        conform = bool(conform_held)
+    if at_stored and conform == stored_conforms:
         with np.load(folder / meta["files"]["surfaces"]) as data:
             fv, ff = data["fine_vertices"].astype(np.float64), data["fine_faces"].astype(np.int64)
             cv, cf = data["coarse_vertices"], data["coarse_faces"].astype(np.int64)
@@ -121,22 +136,10 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
         held[np.asarray(meta["fixed"]["vertices"], dtype=np.int64)] = True
     else:
         volume = read_volume_npz(folder / meta["files"]["volume"])
-        surf = from_volume(volume["mask"], volume["spacing"], int(coarse_vertices), origin=volume["origin"],
-                           direction=volume["direction"], particle_density=particle_density, seed=seed,
-                           smooth=meta["fine"].get("smooth", "taubin"))
-        held = _held(meta, surf, volume)
-    if conform_held:
-        if "rule" not in meta["fixed"]:
-            raise ValueError(f"conform_held needs a geometric held rule; {meta['name']} is held by "
-                             f"{meta['fixed'].get('kind', 'its vertex list')} (fixed.description: "
-                             f"{meta['fixed'].get('description')!r})")
-        from mjbem.surfaces.conform import conforming_mesh
-
-        fv = np.asarray(surf.fine.vertices, dtype=np.float64)
-        ff = np.asarray(surf.fine.faces, dtype=np.int64)
-        cv = np.asarray(surf.coarse.vertices, dtype=np.float64)
-        cv, cf, held = conforming_mesh(cv, np.asarray(surf.coarse.faces, dtype=np.int64), fv, ff,
-                                       meta["fixed"]["rule"], n_target=len(cv))
-        surf = from_meshes(fv, ff, cv, cf, particle_density=particle_density, seed=seed)
+        surf = from_volume(volume["mask"], volume["spacing"], int(coarse_vertices or stored),
+                           origin=volume["origin"], direction=volume["direction"],
+                           particle_density=particle_density, seed=seed,
+                           smooth=meta["fine"].get("smooth", "taubin"), held=rule if conform else None)
+        held = surf.fixed if conform else _held(meta, surf, volume)
     surf = dataclasses.replace(surf, fixed=held)
     return OrganModel(name=meta["name"], surfaces=surf, fixed=held, material=dict(meta["material"]), meta=meta)

@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SpherePress", "press_forces", "block_surface", "organ_surface", "liver_sites",
+__all__ = ["SpherePress", "press_forces", "block_surface", "organ_surface", "liver_sites", "LIVER_SITES",
            "liver_press", "liver_reference", "LIVER_RADII", "LIVER_DEPTHS", "LIVER_LEVELS"]
 
 #: Growth of the target surface edge per unit distance from the contact patch (and the held
@@ -386,30 +386,28 @@ LIVER_DEPTHS = {0.0025: (0.0005, 0.001, 0.002), 0.01: (0.0005, 0.001, 0.002, 0.0
 LIVER_LEVELS = {0: 1 / 3, 1: 1 / (3 * np.sqrt(2)), 2: 1 / 6}
 DEFAULT_LIVER_LEVEL = 1
 
-#: Near the thin inferior border of the right lobe, on its anterior surface (organ frame, m):
-#: the coarse vertex nearest this (the lobe is about 3 cm thick there, its surface tilted 45
-#: degrees from the anterior direction).
-BORDER_TARGET = (-0.054, -0.059, 0.05)
+#: The two press sites on the liver (organ frame, m) and their press directions (unit): the
+#: right lobe's dome (the highest coarse vertex with x < -3 cm, :func:`mjbem.reference.contact.dome`),
+#: and a point near the lobe's thin inferior border on its anterior surface (about 3 cm thick
+#: there, the surface tilted 45 degrees from anterior). Each was a coarse vertex of the model of
+#: 2026-12-17 projected onto the fine surface, pressed along the fine surface's inward normal
+#: there. They are fixed here, so that the stored table (which the fine surface, the held rule
+#: and these define) holds while the coarse mesh changes.
+LIVER_SITES = {
+    "dome": ((-0.05421231907519115, -0.01358068236339631, 0.06921924506370884),
+             (-0.014622505601815576, 0.006546822375295837, -0.9998716524868135)),
+    "border": ((-0.05422776319234622, -0.059074864002109186, 0.04941336518259248),
+               (0.16945171256379882, 0.7040847699764091, -0.6896018806503234)),
+}
 
 #: Bumped whenever a change alters the cached reference numbers.
 _METHOD_VERSION = "contact-fem-mortar-1"
 
 
 def liver_sites() -> dict:
-    """The two press sites on the liver, ``{"dome": (site, direction), "border": ...}``: a coarse
-    vertex of the shipped model (the right lobe's dome, :func:`mjbem.reference.contact.dome`,
-    and the one nearest :data:`BORDER_TARGET`) projected onto the fine surface, pressed along the
-    fine surface's inward normal there."""
-    from mjbem.reference.contact import dome
-    from mjbem.reference.organ_patch import OrganPatchProblem
-    from mjbem.surfaces.projector import Projector
-
-    problem = OrganPatchProblem("liver")
-    coarse = np.asarray(problem.model.surfaces.coarse.vertices, dtype=float)
-    border = coarse[np.argmin(np.linalg.norm(coarse - np.asarray(BORDER_TARGET), axis=1))]
-    points, normals = Projector(*problem.fine_surface()).project(np.stack([dome(coarse), border]))
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    return {"dome": (points[0], -normals[0]), "border": (points[1], -normals[1])}
+    """The two press sites on the liver, ``{"dome": (site (3,), direction (3,)), "border": ...}``
+    (:data:`LIVER_SITES`, as arrays)."""
+    return {name: (np.array(point), np.array(direction)) for name, (point, direction) in LIVER_SITES.items()}
 
 
 def liver_press(site: str, radius: float, level: int = DEFAULT_LIVER_LEVEL, *,

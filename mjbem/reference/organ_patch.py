@@ -140,38 +140,31 @@ class OrganPatchProblem:
 
     def coarse_surface(self, n_vertices: int | None = None, *, conforming: bool = True):
         """A coarse BEM surface of the organ with about ``n_vertices`` vertices and its held
-        vertices: ``(vertices (n, 3) m, faces (f, 3), fixed (n,) bool)``.
+        vertices, as :func:`mjbem.models.load` gives it to users:
+        ``(vertices (n, 3) m, faces (f, 3), fixed (n,) bool)``.
 
         Parameters
         ----------
         n_vertices : int, optional
             Wanted vertex count; default the stored coarse mesh's.
         conforming : bool
-            True (default): a mesh whose edges follow the held region's boundary and which is
-            graded towards it (:func:`mjbem.surfaces.conform.conforming_mesh`, within ~10 % of
-            ``n_vertices``; cached in memory per count), held = on the boundary or inside by
-            the fine surface's normals, as the FEM reference decides. False: the model's plain
-            mesh (the stored one, or rebuilt from the volume at ``n_vertices``), held by the
-            rule at its vertices with its own normals (:meth:`held_vertices`).
+            True (default): the model's mesh, whose edges follow the held region's boundary
+            (:func:`mjbem.surfaces.conform.conforming_mesh`, within ~8 % of ``n_vertices``), held
+            = on the boundary or inside by the fine surface's normals, as the FEM reference
+            decides. False: a plain remesh at that count, held by the rule at its vertices with
+            its own normals (``conform_held=False``).
         """
-        if conforming:
-            key = None if n_vertices is None else int(n_vertices)
-            cache = self.__dict__.setdefault("_conforming_meshes", {})
-            if key not in cache:
-                from mjbem.surfaces.conform import conforming_mesh
-
-                cv, cf, _ = self.coarse_surface(None, conforming=False)
-                fv, ff = self.fine_surface()
-                cache[key] = conforming_mesh(cv, cf, fv, ff, self.rule,
-                                             n_target=len(cv) if key is None else key)
-            v, f, fixed = cache[key]
-            return v.copy(), f.copy(), fixed.copy()
         from mjbem.organ import loader as models
 
-        m = self.model if n_vertices is None else models.load(self.organ, coarse_vertices=int(n_vertices))
-        c = m.surfaces.coarse
-        v, f = np.asarray(c.vertices, dtype=float), np.asarray(c.faces, dtype=np.int64)
-        return v, f, self.held_vertices(v, f)
+        key = (None if n_vertices is None else int(n_vertices), bool(conforming))
+        cache = self.__dict__.setdefault("_coarse_meshes", {})
+        if key not in cache:
+            m = models.load(self.organ, coarse_vertices=key[0], conform_held=key[1])
+            c = m.surfaces.coarse
+            cache[key] = (np.asarray(c.vertices, dtype=float), np.asarray(c.faces, dtype=np.int64),
+                          np.asarray(m.fixed, dtype=bool))
+        v, f, fixed = cache[key]
+        return v.copy(), f.copy(), fixed.copy()
 
     # -- boundary conditions ---------------------------------------------------------------
 

@@ -101,7 +101,8 @@ class OrganSurfaces:
         ``count * voxel volume`` (m^3) of the segmentation after component selection and
         filling (:func:`from_volume` only).
     fixed : (n_coarse,) bool or None
-        Held coarse vertices, when the surfaces come from an organ model (``mjbem.organ.loader``).
+        Held coarse vertices: of a held region the coarse mesh conforms to (``held=`` of
+        :func:`from_volume`, :func:`from_mesh`), or of an organ model (``mjbem.organ.loader``).
     timings : dict
         Seconds spent per stage (not part of the result's identity).
     """
@@ -177,6 +178,7 @@ def from_volume(
     seed: int = 0,
     neighbours: int = DEFAULT_NEIGHBOURS,
     support: float = DEFAULT_SUPPORT,
+    held=None,
 ) -> OrganSurfaces:
     """Organ surfaces from a segmentation volume (the paper's pipeline, one call).
 
@@ -190,7 +192,7 @@ def from_volume(
         Voxel size along the array axes ``(n0, n1, n2)`` in **metres** (CT: ~0.5e-3 to 5e-3);
         required unless ``mask`` is a Volume.
     coarse_vertices : int
-        Vertex count of the coarse physics mesh (reached exactly).
+        Vertex count of the coarse physics mesh (reached exactly; within ~8 % with ``held``).
     label : int, optional
         The organ's label in a labelled volume.
     particle_density : float
@@ -232,6 +234,13 @@ def from_volume(
         Seed of the particle sampling (``particle_density > 1``).
     neighbours, support : int, float
         Kernel-map neighbourhood (:func:`mjbem.surfaces.interp.kernel_map`).
+    held : list of dict, optional
+        The held region as a geometric rule (:func:`mjbem.surfaces.held.held_points`, in the
+        output frame, m). Given, the coarse mesh *conforms* to the region's boundary on the fine
+        surface (:func:`mjbem.surfaces.conform.conforming_mesh`: its edges follow the boundary
+        curve, held = on it or inside), and ``fixed`` is set. The BEM then represents the clamp
+        edge's singular reaction (:mod:`mjbem.bem.clamp`); a vertex mask on a plain mesh puts
+        the region's edge up to half an edge off (``held_edge="auto"`` then drops the split).
 
     Returns
     -------
@@ -269,7 +278,7 @@ def from_volume(
     timings["fine"] = time.perf_counter() - start
 
     surfaces = _assemble(vertices, faces, coarse_vertices, particle_density, match_volume, seed,
-                         {"neighbours": neighbours, "support": support}, timings)
+                         {"neighbours": neighbours, "support": support}, timings, held)
     return dataclasses.replace(surfaces, voxel_volume=voxel_volume)
 
 
@@ -283,6 +292,7 @@ def from_mesh(
     seed: int = 0,
     neighbours: int = DEFAULT_NEIGHBOURS,
     support: float = DEFAULT_SUPPORT,
+    held=None,
 ) -> OrganSurfaces:
     """Organ surfaces from a closed surface mesh the user already has.
 
@@ -300,8 +310,8 @@ def from_mesh(
         Vertex count of the coarse physics mesh.
     scale : float
         Factor to metres (STL files are often in millimetres: ``scale=1e-3``).
-    particle_density, match_volume, seed, neighbours, support
-        As in :func:`from_volume`.
+    particle_density, match_volume, seed, neighbours, support, held
+        As in :func:`from_volume` (``held``: a rule in the mesh's frame after ``scale``, m).
 
     Returns
     -------
@@ -327,7 +337,7 @@ def from_mesh(
         )
     timings["fine"] = time.perf_counter() - start
     return _assemble(vertices, faces, coarse_vertices, particle_density, match_volume, seed,
-                     {"neighbours": neighbours, "support": support}, timings)
+                     {"neighbours": neighbours, "support": support}, timings, held)
 
 
 def from_meshes(fine_vertices, fine_faces, coarse_vertices, coarse_faces, *,
@@ -358,18 +368,27 @@ def from_meshes(fine_vertices, fine_faces, coarse_vertices, coarse_faces, *,
 
 
 def _assemble(vertices, faces, coarse_vertices, particle_density, match_volume, seed, kernel,
-              timings) -> OrganSurfaces:
-    """Coarse mesh, particles, maps and quality for a checked fine mesh."""
+              timings, held=None) -> OrganSurfaces:
+    """Coarse mesh (conforming to ``held``'s boundary when given), particles, maps and quality
+    for a checked fine mesh."""
     coarse_vertices = checks.count("coarse_vertices", coarse_vertices, MIN_COARSE_VERTICES)
     check_density(particle_density)
     start = time.perf_counter()
     cv, cf = remesh(vertices, faces, coarse_vertices)
+    fixed = None
+    if held is not None:
+        from mjbem.surfaces.conform import conforming_mesh
+        from mjbem.surfaces.held import check_rule
+
+        cv, cf, fixed = conforming_mesh(cv, cf, vertices, faces, check_rule(held),
+                                        n_target=coarse_vertices)
     if match_volume:
         cv = _match_volume(cv, cf, signed_volume(vertices, faces))
     cv, cf = check_surface(cv, cf)
     timings["coarse"] = time.perf_counter() - start
     surfaces = _surfaces(vertices, faces, cv, cf, particle_density, seed, kernel, timings)
-    if surfaces.coarse_quality.min_angle_deg < MIN_ANGLE_TARGET_DEG:
+    surfaces = dataclasses.replace(surfaces, fixed=fixed)
+    if held is None and surfaces.coarse_quality.min_angle_deg < MIN_ANGLE_TARGET_DEG:
         warnings.warn(
             f"coarse mesh minimum angle {surfaces.coarse_quality.min_angle_deg:.1f} deg is below "
             f"the target {MIN_ANGLE_TARGET_DEG:g} deg",

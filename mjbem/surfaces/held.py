@@ -13,7 +13,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 __all__ = ["fixed_vertices", "held_points", "level_set", "voxel_distance", "held_near_label",
-           "rim_voxels"]
+           "rim_voxels", "REGION_KINDS", "check_rule"]
 
 
 def fixed_vertices(vertices, faces, rule) -> np.ndarray:
@@ -55,6 +55,10 @@ def held_points(points, normals, rule) -> np.ndarray:
         - ``"ball"``: ``centre`` (3,), ``radius``: ``|x - centre| < radius``;
         - ``"slab"``: ``point``, ``direction``, ``half_width``: ``|(x - point) . d| < half_width``;
         - ``"halfspace"``: ``point``, ``direction``: ``(x - point) . d > 0``;
+        - ``"box"``: ``centre``, ``half_extents`` (3,), optional ``axes`` (3, 3) whose rows are
+          the box's axes (default x, y, z): ``|(x - centre) . a_i| < h_i`` for every axis;
+        - ``"intersection"``: ``regions``, a list of regions (any kind, with their own normal
+          conditions): the points in all of them;
         - ``"all"``: every point;
 
         and optionally ``normal`` (3,) with ``min_cos``: only points whose outward unit normal
@@ -93,25 +97,76 @@ def level_set(points, normals, rule, normal_scale: float = 1.0) -> np.ndarray:
     n = np.asarray(normals, dtype=float)
     if v.ndim != 2 or v.shape[1] != 3 or n.shape != v.shape:
         raise ValueError(f"points and normals must both be (m, 3); got {v.shape} and {n.shape}")
+    if isinstance(rule, dict) or not len(rule):
+        raise ValueError(f"a held-region rule is a non-empty list of regions (dicts); got {rule!r}")
     phi = np.full(len(v), np.inf)
     for region in rule:
-        kind = region.get("kind")
-        if kind == "ball":
-            g = np.linalg.norm(v - np.asarray(region["centre"], dtype=float), axis=1) - region["radius"]
-        elif kind in ("slab", "halfspace"):
-            d = np.asarray(region["direction"], dtype=float)
-            s = (v - np.asarray(region["point"], dtype=float)) @ (d / np.linalg.norm(d))
-            g = np.abs(s) - region["half_width"] if kind == "slab" else -s
-        elif kind == "all":
-            g = np.full(len(v), -np.inf)
-        else:
-            raise ValueError(f"unknown fixed-region kind {kind!r} (ball, slab, halfspace, all)")
-        if "normal" in region:
-            axis = np.asarray(region["normal"], dtype=float)
-            c = n @ (axis / np.linalg.norm(axis))
-            g = np.maximum(g, normal_scale * (float(region.get("min_cos", 0.0)) - c))
-        phi = np.minimum(phi, g)
+        phi = np.minimum(phi, _region_level_set(v, n, region, normal_scale))
     return phi
+
+
+def check_rule(rule) -> list:
+    """A held-region rule checked before use: a non-empty list of regions (dicts with a known
+    ``kind`` and their parameters); returned as given.
+
+    Raises
+    ------
+    ValueError
+        Not a list of dicts, an unknown kind, a missing or malformed parameter (with what was
+        expected).
+    """
+    if not isinstance(rule, list) or not rule or not all(isinstance(r, dict) and "kind" in r for r in rule):
+        raise ValueError("the held rule must be a non-empty list of regions, each a JSON "
+                         f"object with a \"kind\" (one of {', '.join(REGION_KINDS)}); got {rule!r}")
+    try:   # every region's parameters, on one point
+        level_set(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), rule)
+    except KeyError as exc:
+        raise ValueError(f"a region of the held rule lacks {exc.args[0]!r} (see "
+                         "mjbem.surfaces.held.held_points)") from None
+    except (TypeError, IndexError, ValueError) as exc:
+        if str(exc).startswith(("unknown", "a box", "an intersection")):
+            raise
+        raise ValueError(f"the held rule has a bad parameter ({exc}): centre, point, direction and normal "
+                         "are 3 numbers, radius, half_width and min_cos one (see "
+                         "mjbem.surfaces.held.held_points)") from None
+    return rule
+
+
+#: Region kinds of a held-region rule (:func:`held_points`).
+REGION_KINDS = ("ball", "slab", "halfspace", "box", "intersection", "all")
+
+
+def _region_level_set(v, n, region, normal_scale):
+    """One region's signed level set (m): its geometry's, then its normal condition's."""
+    kind = region.get("kind") if isinstance(region, dict) else None
+    if kind == "ball":
+        g = np.linalg.norm(v - np.asarray(region["centre"], dtype=float), axis=1) - region["radius"]
+    elif kind in ("slab", "halfspace"):
+        d = np.asarray(region["direction"], dtype=float)
+        s = (v - np.asarray(region["point"], dtype=float)) @ (d / np.linalg.norm(d))
+        g = np.abs(s) - region["half_width"] if kind == "slab" else -s
+    elif kind == "box":
+        axes = np.asarray(region.get("axes", np.eye(3)), dtype=float)
+        half = np.asarray(region["half_extents"], dtype=float)
+        if axes.shape != (3, 3) or half.shape != (3,) or not np.all(half > 0):
+            raise ValueError(f"a box needs axes (3, 3) and half_extents (3,) > 0; got {region!r}")
+        local = (v - np.asarray(region["centre"], dtype=float)) @ (
+            axes / np.linalg.norm(axes, axis=1, keepdims=True)).T
+        g = np.max(np.abs(local) - half, axis=1)
+    elif kind == "intersection":
+        parts = region.get("regions")
+        if not parts:
+            raise ValueError(f"an intersection needs a non-empty list of regions; got {region!r}")
+        g = np.max([_region_level_set(v, n, part, normal_scale) for part in parts], axis=0)
+    elif kind == "all":
+        g = np.full(len(v), -np.inf)
+    else:
+        raise ValueError(f"unknown fixed-region kind {kind!r}; expected one of {REGION_KINDS}")
+    if "normal" in region:
+        axis = np.asarray(region["normal"], dtype=float)
+        c = n @ (axis / np.linalg.norm(axis))
+        g = np.maximum(g, normal_scale * (float(region.get("min_cos", 0.0)) - c))
+    return g
 
 
 # --------------------------------------------------------------------------------------------
