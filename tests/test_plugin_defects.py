@@ -110,6 +110,37 @@ def _probe_over_liver(plugin):
     return probe, float(below[:, 2].max())
 
 
+def test_steady_press_past_the_tips_equator_grows_smoothly(liver):
+    """The probe pressed straight down at 0.14 m/s (0.28 mm a 2 ms step) until its 2.5 mm tip
+    is 1.5 cm deep, far past its equator (the tissue then meets the shaft too). Before the fix,
+    the curved patch's apex row (mjbem.plugin.patch_kernels.apexes) took a line through the
+    tip's centre that pointed out of the organ once the dented surface lay below that centre:
+    a negative depth, a 27 mm patch, and the force alternated 5 / 27 N every step from 4 mm
+    deep (on a 1000-vertex mesh it then fell to 0 N). Left: while the tip's equator passes the
+    surface (1.5-2.5 N, six steps) a contact point changes between the tip and the shaft, and
+    the force saw-tooths by up to 0.25 N (15 %) before it grows smoothly again. Asserted on every
+    step after the first contact: the force never falls by more than 20 % of itself plus
+    0.05 N, never jumps by more than 1.5 N (measured at most 0.6 N), and ends above 10 N (14.5 N
+    measured)."""
+    model, data, plugin = liver
+    _reset(plugin)
+    probe, top = _probe_over_liver(plugin)
+    radius = float(model.geom("probe_tip").size[0])
+    start = top + radius + 1e-3
+    forces = []
+    for k in range(int(0.0175 / 0.28e-3)):
+        data.mocap_pos[probe, 2] = start - 0.28e-3 * k
+        plugin.step()
+        forces.append(float(np.linalg.norm(plugin.force("liver", "probe"))))
+    forces = np.array(forces)
+    first = int(np.argmax(forces > 0))
+    steps = np.diff(forces[first:])
+    assert forces[first:].min() > 0.0, "contact lost during the press"
+    assert np.all(steps > -(0.2 * forces[first:-1] + 0.05)), np.round(forces[first:], 3)
+    assert steps.max() < 1.5, np.round(forces[first:], 3)
+    assert forces[-1] > 10.0, forces[-1]
+
+
 def test_probe_teleported_10_cm_deep_is_flagged_and_bounded(liver):
     """A 10 cm jump into the liver asks for five times the small-deformation range
     (MAX_INDENTATION, 2 cm): a warning, the flag (coupling and plugin), and a finite force near

@@ -92,9 +92,11 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
         if not length > 0.0:
             continue
         m0, m1, m2 = m0 / length, m1 / length, m2 / length
+        if m0 * mdir[i, 0] + m1 * mdir[i, 1] + m2 * mdir[i, 2] <= 0.0:
+            continue          # the tissue under the tool is pushed past its core: no apex above
         lo, hi = interval1(kind, geom_size[g], gpos[g], gmat[g], x0, x1, x2, m0, m1, m2)
-        if lo != lo:
-            continue
+        if not lo < 0.0:
+            continue          # NaN (the line misses it), or the tool not reached along it
         req_out[i] = -lo
         m_out[i, 0], m_out[i, 1], m_out[i, 2] = m0, m1, m2
         positions[i, 0], positions[i, 1], positions[i, 2] = x0, x1, x2
