@@ -1,7 +1,7 @@
 """The organ benchmark (mjbem.reference.organ_patch): the problem's definition and its FEM reference.
 
 Tolerances, and why:
-- The held set of the stored coarse mesh is the model's own (same rule, same normals): exact.
+- The held set of the stored coarse mesh (conforming, or the rule at its vertices) is the model's own: exact.
 - Nodal forces: their sum is the 7-point integral of the traction over the loaded faces, which
   on the fine surface (1-2 mm edges, Gaussian width 20 mm) matches a 4x finer quadrature to
   1e-6 relative; the 1200-vertex coarse surface, a different polyhedron, to 2 %.
@@ -54,8 +54,10 @@ def quick_solutions(kidney, private_cache):
 
 @pytest.mark.parametrize("organ", ["liver", "kidney"])
 def test_held_set_is_the_models(organ):
+    from mjbem.organ.anatomy import ORGANS
+
     problem = fo.OrganPatchProblem(organ)
-    _, _, fixed = problem.coarse_surface(conforming=False)
+    _, _, fixed = problem.coarse_surface(conforming=ORGANS[organ].conforming)
     stored = np.zeros(len(fixed), dtype=bool)
     stored[np.asarray(problem.model.meta["fixed"]["vertices"])] = True
     np.testing.assert_array_equal(fixed, stored)

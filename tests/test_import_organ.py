@@ -238,10 +238,22 @@ def test_held_rule(seg, tmp_path):
     model = models.load(out)
     cv = np.asarray(model.surfaces.coarse.vertices)
     assert model.meta["fixed"]["rule"] == [rule]
-    np.testing.assert_array_equal(model.fixed, cv[:, 2] < -0.01)
+    # the coarse mesh conforms to the plane: held where the vertex's closest point on the fine
+    # surface lies below it (the volume match moves the vertices up to ~1.5 mm off that surface
+    # on this 200-vertex blob), the vertices on the plane held too, none above it
+    from mjbem.surfaces.projector import Projector
+
+    def conforms(m):
+        fine = m.surfaces.fine
+        x, _ = Projector(np.asarray(fine.vertices), np.asarray(fine.faces)).project(
+            np.asarray(m.surfaces.coarse.vertices))
+        assert m.meta["coarse"]["conforming"]
+        assert np.all(m.fixed[x[:, 2] < -0.01 - 1e-5]) and not np.any(m.fixed[x[:, 2] > -0.01 + 1e-5])
+        assert (np.abs(x[m.fixed, 2] + 0.01) < 1e-5).sum() > 5          # on the plane
+    conforms(model)
+    assert abs(len(model.fixed) - 200) <= 0.08 * 200
     assert model.material["young_modulus"] == 100e3      # the porcine liver default
-    other = models.load(out, coarse_vertices=240)
-    np.testing.assert_array_equal(other.fixed, np.asarray(other.surfaces.coarse.vertices)[:, 2] < -0.01)
+    conforms(models.load(out, coarse_vertices=240))
     assert '"kind": "halfspace"' in (out / "README.md").read_text()
 
 

@@ -38,8 +38,13 @@ def test_small_models_load_valid(small, name):
     s = model.surfaces
     for mesh in (s.fine, s.coarse):
         check_surface(mesh.vertices, mesh.faces)
-    assert s.coarse_quality.n_vertices == anatomy.ORGANS[name].small_coarse_vertices
-    assert s.min_angle_deg > 20.0
+    # conforming to the held region: the count within conforming_mesh's 8 %, and triangles cut by
+    # the region's boundary down to ~12 degrees (moves onto it are refused below 15)
+    assert abs(s.coarse_quality.n_vertices - anatomy.ORGANS[name].small_coarse_vertices) <= (
+        0.08 * anatomy.ORGANS[name].small_coarse_vertices)
+    assert s.min_angle_deg > 10.0
+    if anatomy.ORGANS[name].conforming:
+        _assert_held_conforms(model)
     assert signed_volume(s.coarse.vertices, s.coarse.faces) == pytest.approx(s.fine_quality.volume, rel=0.03)
     assert 0 < model.fixed.sum() < 0.5 * model.fixed.size
     assert s.fixed is model.fixed
@@ -60,16 +65,21 @@ def test_shipped_model(name):
     meta = json.loads((folder / "organ.json").read_text())
     _check_meta(meta)
     assert meta["small"] is False and abs(meta["coarse"]["n_vertices"] - SHIPPED[name]) <= 0.08 * SHIPPED[name]
-    assert meta["coarse"]["min_angle_deg"] > 30.0
+    conforming = anatomy.ORGANS[name].conforming
+    assert meta["coarse"]["conforming"] == conforming
+    assert meta["coarse"]["min_angle_deg"] > (10.0 if conforming else 30.0)
     with np.load(folder / "surfaces.npz") as data:
         fv, ff, cv, cf = (data[k] for k in ("fine_vertices", "fine_faces", "coarse_vertices", "coarse_faces"))
     check_surface(fv, ff.astype(np.int64))
     check_surface(cv, cf.astype(np.int64))
     assert len(cv) == meta["coarse"]["n_vertices"] and len(fv) > 10 * len(cv)
-    # The stored fixed vertices are the geometric rule evaluated on the stored mesh.
-    held = models.fixed_vertices(cv, cf, meta["fixed"]["rule"])
-    assert np.flatnonzero(held).tolist() == meta["fixed"]["vertices"]
-    assert 0 < held.sum() < 0.4 * held.size
+    # The stored fixed vertices conform to the rule (test_held_sets_conform_...), or are the
+    # rule evaluated on the stored mesh's vertices; the held region is a third of the surface or
+    # less, with its boundary's vertices.
+    assert 0 < len(meta["fixed"]["vertices"]) == meta["fixed"]["count"] < 0.45 * len(cv)
+    if not conforming:
+        held = models.fixed_vertices(cv, cf, meta["fixed"]["rule"])
+        assert np.flatnonzero(held).tolist() == meta["fixed"]["vertices"]
 
 
 def test_shipped_models_are_small():
@@ -208,11 +218,13 @@ def _assert_held_conforms(model):
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
-def test_other_resolutions_conform_and_held_points_checks_shapes(name):
-    # a rebuilt resolution conforms to the held rule by default (a few seconds a mesh)
-    m = models.load(name, coarse_vertices=300)
-    assert m.surfaces.coarse_quality.min_angle_deg > 10.0     # cut triangles: ~12 degrees
+def test_held_sets_conform_and_held_points_checks_shapes(name):
+    m = models.load(name, conform_held=True)        # the stored mesh, or the same size rebuilt
     _assert_held_conforms(m)
+    # a rebuilt resolution conforms to the held rule too (a few seconds a mesh)
+    other = models.load(name, coarse_vertices=300)
+    assert other.surfaces.coarse_quality.min_angle_deg > 10.0     # cut triangles: ~12 degrees
+    _assert_held_conforms(other)
     v = m.surfaces.coarse.vertices
     with pytest.raises(ValueError, match=r"\(m, 3\)"):
         models.held_points(v, v[:-1], m.meta["fixed"]["rule"])

@@ -150,6 +150,11 @@ class OrganSpec:
     fixed_description : str
     summary : str
         What the model approximates (for README.md).
+    conforming : bool
+        Whether the stored coarse mesh conforms to the held region's boundary
+        (:func:`mjbem.surfaces.conform.conforming_mesh`; the BEM then carries the clamp edge's
+        singular reaction). Other resolutions (``models.load(..., coarse_vertices=n)``) conform
+        either way.
     """
 
     name: str
@@ -164,6 +169,7 @@ class OrganSpec:
     fixed_rule: list
     fixed_description: str
     summary: str
+    conforming: bool = True
 
 
 def _material(preset: str) -> dict:
@@ -206,6 +212,11 @@ _LIVER = OrganSpec(
         "a shallow renal impression is pressed into the right lobe's underside. Not modelled: "
         "gallbladder fossa, porta hepatis, fissures, caudate lobe detail, vessels."
     ),
+    # The stored liver mesh stays the vertex-held one for now: its contact is validated against
+    # the contact FEM on it (mjbem.reference.contact_fem), and on the conforming mesh of 1198
+    # vertices the 2.5 mm sphere at the dome read 1.16 of the FEM at 0.5 mm (0.98 here), a
+    # mesh dependence of the patch contact (issue 11) to resolve before the switch.
+    conforming=False,
 )
 
 _KIDNEY = OrganSpec(
@@ -308,10 +319,11 @@ def build(name: str, out_dir, *, small: bool = False, coarse_vertices: int | Non
     mask, spacing, origin = synthetic_volume(name, spacing)
     t_volume = time.perf_counter() - start
     start = time.perf_counter()
-    surf = _surfaces.from_volume(mask, spacing, n_coarse, origin=origin)
+    surf = _surfaces.from_volume(mask, spacing, n_coarse, origin=origin,
+                                 held=spec.fixed_rule if spec.conforming else None)
     t_surfaces = time.perf_counter() - start
-    cv, cf = np.asarray(surf.coarse.vertices), np.asarray(surf.coarse.faces)
-    held = fixed_vertices(cv, cf, spec.fixed_rule)
+    held = surf.fixed if spec.conforming else fixed_vertices(
+        np.asarray(surf.coarse.vertices), np.asarray(surf.coarse.faces), spec.fixed_rule)
 
     volume = surf.fine_quality.volume
     meta = {
@@ -330,7 +342,7 @@ def build(name: str, out_dir, *, small: bool = False, coarse_vertices: int | Non
         "extent_m": [round(float(e), 6) for e in np.ptp(np.asarray(surf.fine.vertices), axis=0)],
         "voxel_spacing_m": [float(s) for s in spacing],
         "fine": _quality_dict(surf.fine_quality),
-        "coarse": _quality_dict(surf.coarse_quality),
+        "coarse": {**_quality_dict(surf.coarse_quality), "conforming": spec.conforming},
         "coarse_max_deviation_m": round(surf.max_deviation, 9),
         "fixed": {
             "description": spec.fixed_description,
@@ -343,6 +355,19 @@ def build(name: str, out_dir, *, small: bool = False, coarse_vertices: int | Non
     write_model_folder(out, meta, surf, mask, spacing, origin, readme=_readme(spec, meta))
     # Timings vary from run to run: returned, not written (the files stay reproducible).
     return {**meta, "timings_s": {"volume": t_volume, "from_volume": t_surfaces, **surf.timings}}
+
+
+def _held_text(spec: OrganSpec) -> str:
+    if spec.conforming:
+        return ("The coarse mesh's edges follow the region's\nboundary on the fine surface "
+                "(`mjbem.surfaces.conform.conforming_mesh`); the held vertices are\nthose on it "
+                "and inside, so the BEM carries the clamp edge's singular reaction\n"
+                "(`mjbem.bem.clamp`). `mjbem.models.load(name, coarse_vertices=N)` builds other "
+                "resolutions the\nsame way.")
+    return ("Held where the rule selects the stored mesh's\nvertices (with the mesh's own "
+            "normals). `mjbem.models.load(name, coarse_vertices=N)` builds other\nresolutions "
+            "with edges along the region's boundary (`mjbem.surfaces.conform.conforming_mesh`), "
+            "as\n`conform_held=True` does at this one.")
 
 
 def _readme(spec: OrganSpec, meta: dict) -> str:
@@ -360,7 +385,7 @@ downloads). Regenerate rather than edit.
 Built as an implicit function (`mjbem.organ.anatomy.{spec.field.__name__}`) sampled on voxels of
 {' x '.join(f'{1000 * s:g}' for s in meta['voxel_spacing_m'])} mm, then the pipeline of
 `mjbem.surfaces.build.from_volume` (largest component, filled, marching cubes, Taubin smoothing,
-isotropic coarse remesh).
+isotropic coarse remesh{" conforming to the held region's boundary" if spec.conforming else ""}).
 
 {sizes_table(meta)}
 
@@ -375,10 +400,7 @@ density = {meta['material']['density']:g} kg/m^3 (`mjbem.Material.{meta['materia
 
 The organ is {spec.fixed_description}: {meta['fixed']['count']} of {coarse['n_vertices']} coarse
 vertices, listed in `organ.json` (`fixed.vertices`) and given there as a geometric rule
-(`fixed.rule`, `mjbem.surfaces.held.held_points`), held where the rule selects the stored mesh's
-vertices. `mjbem.models.load(name, coarse_vertices=N)` builds other resolutions with edges along the
-region's boundary (`mjbem.surfaces.conform.conforming_mesh`), as `conform_held=True` does at this
-one.
+(`fixed.rule`, `mjbem.surfaces.held.held_points`). {_held_text(spec)}
 
 {rules}
 

@@ -31,7 +31,11 @@ Held region
     :func:`mjbem.surfaces.held.held_points` (a region or a list of regions, their union: ``halfspace``,
     ``ball``, ``slab``, ``box``, ``intersection`` of regions, ``all``, each optionally with a
     ``normal`` cone), in the organ frame
-    above (metres). Stored as ``fixed.rule``, as for the shipped models.
+    above (metres). Stored as ``fixed.rule``, as for the shipped models; the coarse mesh then
+    conforms to the region's boundary (:func:`mjbem.surfaces.conform.conforming_mesh`, so the BEM
+    carries the clamp edge's singular reaction, :mod:`mjbem.bem.clamp`), with about
+    ``--coarse-vertices`` vertices (within 8 %). A label-held region stays vertex-held: its edge
+    is a voxel-scale level set, not yet one the mesh can follow smoothly.
 
 Material
     ``--young-modulus`` (Pa), ``--poisson-ratio``, ``--density`` (kg/m^3); unset values and the
@@ -248,7 +252,7 @@ def import_organ(segmentation, out_dir, *, label, held_label=None, held_rule=Non
 
     start = time.perf_counter()
     surf = from_volume(mask, spacing, int(coarse_vertices), origin=origin, direction=direction,
-                       smooth=SMOOTHING)
+                       smooth=SMOOTHING, held=rule)
     t_surfaces = time.perf_counter() - start
     fv, ff = np.asarray(surf.fine.vertices), np.asarray(surf.fine.faces)
     cv, cf = np.asarray(surf.coarse.vertices), np.asarray(surf.coarse.faces)
@@ -266,7 +270,7 @@ def import_organ(segmentation, out_dir, *, label, held_label=None, held_rule=Non
         fixed = {"kind": "label", "description": description, "label": held_label,
                  "distance_voxels": held_distance}
     else:
-        held = fixed_vertices(cv, cf, rule)
+        held = surf.fixed                 # the coarse mesh conforms to the rule's boundary
         fine_fixed = fixed_vertices(fv, ff, rule)
         description = "where the geometric rule `fixed.rule` holds"
         fixed = {"kind": "rule", "description": description, "rule": rule}
@@ -306,7 +310,7 @@ def import_organ(segmentation, out_dir, *, label, held_label=None, held_rule=Non
         "extent_m": [round(float(e), 6) for e in np.ptp(fv, axis=0)],
         "voxel_spacing_m": [float(s) for s in spacing],
         "fine": {**quality_dict(surf.fine_quality), "smooth": SMOOTHING},
-        "coarse": quality_dict(surf.coarse_quality),
+        "coarse": {**quality_dict(surf.coarse_quality), "conforming": rule is not None},
         "coarse_max_deviation_m": round(surf.max_deviation, 9),
         "fixed": fixed,
         "generator": command,

@@ -375,15 +375,19 @@ def _assemble(vertices, faces, coarse_vertices, particle_density, match_volume, 
     check_density(particle_density)
     start = time.perf_counter()
     cv, cf = remesh(vertices, faces, coarse_vertices)
-    fixed = None
+    fixed, along = None, None
     if held is not None:
         from mjbem.surfaces.conform import conforming_mesh
         from mjbem.surfaces.held import check_rule
 
         cv, cf, fixed = conforming_mesh(cv, cf, vertices, faces, check_rule(held),
                                         n_target=coarse_vertices)
+        # offset along the fine surface's normal at each vertex (they lie on it), so that a
+        # vertex on the held region's boundary stays over it
+        along = Projector(vertices, faces).project(cv)[1]
+        along /= np.linalg.norm(along, axis=1, keepdims=True)
     if match_volume:
-        cv = _match_volume(cv, cf, signed_volume(vertices, faces))
+        cv = _match_volume(cv, cf, signed_volume(vertices, faces), along)
     cv, cf = check_surface(cv, cf)
     timings["coarse"] = time.perf_counter() - start
     surfaces = _surfaces(vertices, faces, cv, cf, particle_density, seed, kernel, timings)
@@ -426,10 +430,12 @@ def _deviation(cv, cf, fv, ff) -> float:
     return float(np.linalg.norm(closest - points, axis=1).max())
 
 
-def _match_volume(v, f, target, rounds: int = 3):
-    """Offset vertices along their normals until the enclosed volume equals ``target``."""
+def _match_volume(v, f, target, along=None, rounds: int = 3):
+    """Offset vertices along their normals (or the unit directions ``along``, (n, 3)) until the
+    enclosed volume equals ``target``."""
     v = v.copy()
     for _ in range(rounds):
         _, area = face_normals(v, f)
-        v += (target - signed_volume(v, f)) / area.sum() * vertex_normals(v, f)
+        direction = vertex_normals(v, f) if along is None else along
+        v += (target - signed_volume(v, f)) / area.sum() * direction
     return v

@@ -393,6 +393,9 @@ def conforming_mesh(coarse_vertices, coarse_faces, fine_vertices, fine_faces, ru
 
     if n_target is None:
         v, f, on_curve = build(cv, cf)
+    elif len(samples) == 0:      # the region does not cross the surface: nothing to follow
+        v, f = remesh(fv, ff, int(n_target))
+        v, on_curve = field.project(v)[0], np.zeros(len(v), dtype=bool)
     else:
         n_target = int(n_target)
         if n_target < 20:
