@@ -382,10 +382,16 @@ def _assemble(vertices, faces, coarse_vertices, particle_density, match_volume, 
 
         cv, cf, fixed = conforming_mesh(cv, cf, vertices, faces, check_rule(held),
                                         n_target=coarse_vertices)
-        # offset along the fine surface's normal at each vertex (they lie on it), so that a
-        # vertex on the held region's boundary stays over it
+        # the volume match moves the vertices along the fine surface's normal there (they lie on
+        # it) and leaves those on the held region's boundary where they are, on it
         along = Projector(vertices, faces).project(cv)[1]
         along /= np.linalg.norm(along, axis=1, keepdims=True)
+        held_face = fixed[cf].all(axis=1)
+        boundary = np.zeros(len(cv), dtype=bool)
+        boundary[cf[held_face].ravel()] = True
+        on_free = np.zeros(len(cv), dtype=bool)
+        on_free[cf[~held_face].ravel()] = True
+        along[boundary & on_free] = 0.0
     if match_volume:
         cv = _match_volume(cv, cf, signed_volume(vertices, faces), along)
     cv, cf = check_surface(cv, cf)
