@@ -244,12 +244,10 @@ def test_held_rule(seg, tmp_path):
     # vertices are held vertices the curve passes beside (measured 4 of 32, up to 3.6 mm off,
     # 0.7 of an edge; open in issue 12's closing note). A vertex-held mesh has none on it.
     def conforms(m):
+        from mjbem.surfaces.meshcheck import held_boundary
+
         v, f = np.asarray(m.surfaces.coarse.vertices), np.asarray(m.surfaces.coarse.faces)
-        held_face = m.fixed[f].all(axis=1)
-        on_held, on_free = np.zeros(len(v), bool), np.zeros(len(v), bool)
-        on_held[f[held_face].ravel()] = True
-        on_free[f[~held_face].ravel()] = True
-        boundary = m.fixed & on_held & on_free
+        boundary = held_boundary(f, m.fixed)
         assert m.meta["coarse"]["conforming"] and boundary.sum() > 5
         assert np.mean(np.abs(v[boundary, 2] + 0.01) < 1e-6) > 0.8
         assert np.all(v[m.fixed & ~boundary, 2] < -0.01)

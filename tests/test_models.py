@@ -200,18 +200,14 @@ def _assert_held_conforms(model):
     """A conforming mesh's held set: every vertex the rule holds at its closest fine-surface
     point (with the fine normals, as the FEM decides), and the vertices on the region's boundary
     curve (on both held and free faces); no vertex the rule leaves free is held."""
+    from mjbem.surfaces.meshcheck import held_boundary
     from mjbem.surfaces.projector import Projector as _Projector
 
     fine, coarse = model.surfaces.fine, model.surfaces.coarse
     v, f = np.asarray(coarse.vertices), np.asarray(coarse.faces)
     x, n = _Projector(np.asarray(fine.vertices), np.asarray(fine.faces)).project(v)
     inside = models.held_points(x, n / np.linalg.norm(n, axis=1, keepdims=True), model.meta["fixed"]["rule"])
-    held_face = model.fixed[f].all(axis=1)
-    on_curve = np.zeros(len(v), bool)
-    on_curve[f[held_face].ravel()] = True
-    on_free = np.zeros(len(v), bool)
-    on_free[f[~held_face].ravel()] = True
-    on_curve &= on_free
+    on_curve = held_boundary(f, model.fixed)
     assert np.array_equal(model.fixed & ~on_curve, inside & ~on_curve)
     assert not (inside & ~model.fixed).any()
     assert 0 < model.fixed.sum() < len(v)

@@ -191,28 +191,22 @@ def add_singular_traction(vertices, corners, nu, G) -> None:
     near = np.zeros((n, k), dtype=bool)
     for e, points in enumerate(cKDTree(vertices).query_ball_point(centroid, NEAR_DIAMETERS * diameter + radius)):
         near[points, e] = True
-    at_edge = np.zeros((n, k), dtype=bool)            # the edge's own ends: the corner rule
-    at_edge[corners[:, 0], np.arange(k)] = at_edge[corners[:, 1], np.arange(k)] = True
-    near &= ~at_edge
-    far = ~(near | at_edge)
+    # the edge's own ends (a point at a or b of face e) get the corner rule, from that end
+    at_a, at_b = np.zeros((n, k), dtype=bool), np.zeros((n, k), dtype=bool)
+    at_a[corners[:, 0], np.arange(k)] = True
+    at_b[corners[:, 1], np.arange(k)] = True
+    near &= ~(at_a | at_b)
+    far = ~(near | at_a | at_b)
     corner_phi, corner_scale = _corner_rule()
-    swapped = tri[:, [1, 0, 2]]                       # b first: the same rule from b
-    for pairs, faces_xyz, nodes, rule in (
-            (far, tri, corners, lambda x: _face_rule(x, False)),
-            (near, tri, corners, lambda x: _face_rule(x, True)),
-            (at_edge & _first(corners, n), tri, corners, lambda x: _points_weights(x, corner_phi, corner_scale)),
-            (at_edge & ~_first(corners, n), swapped, corners[:, [1, 0, 2]],
-             lambda x: _points_weights(x, corner_phi, corner_scale))):
+    from_b = [1, 0, 2]                                # b first: the same rule from b
+    for pairs, order, (y, w) in (
+            (far, slice(None), _face_rule(tri, False)),
+            (near, slice(None), _face_rule(tri, True)),
+            (at_a, slice(None), _points_weights(tri, corner_phi, corner_scale)),
+            (at_b, from_b, _points_weights(tri[:, from_b], corner_phi, corner_scale))):
         point, face = np.nonzero(pairs)
         if not len(point):
             continue
         ptr, pair_face = _csr(point, face, n)
-        y, w = rule(faces_xyz)
-        integrals.displacement_pairs(vertices, ptr, pair_face, nodes, y, w, float(nu), G)
-
-
-def _first(corners, n):
-    """``(n, k)`` bool: vertex ``i`` is corner ``a`` of face ``e``."""
-    first = np.zeros((n, len(corners)), dtype=bool)
-    first[corners[:, 0], np.arange(len(corners))] = True
-    return first
+        integrals.displacement_pairs(vertices, ptr, pair_face, np.ascontiguousarray(corners[:, order]),
+                                     y, w, float(nu), G)

@@ -196,16 +196,17 @@ def traction_nodes(faces: np.ndarray, fixed: np.ndarray, split: bool = True) -> 
     edge : (m,) int
         Fixed vertices that carry a second, free-side traction value.
     """
+    from mjbem.surfaces.meshcheck import held_boundary
+
     n = len(fixed)
     if not split:
         return faces.copy(), np.zeros(0, np.int64)
-    held_face = fixed[faces].all(axis=1)
-    touches_held = np.zeros(n, bool)
-    touches_held[faces[held_face].ravel()] = True
-    # Free-side corners: fixed vertex, face not held, vertex has held faces to carry its reaction.
-    # A fixed vertex without any held face (an isolated pin) keeps one traction on all its faces.
-    split = fixed[faces] & ~held_face[:, None] & touches_held[faces]
-    edge = np.unique(faces[split])
+    # Free-side corners: an edge vertex (fixed, with held faces to carry its reaction) on a face
+    # that is not held. A fixed vertex without any held face (an isolated pin) keeps one
+    # traction on all its faces.
+    boundary = held_boundary(faces, fixed)
+    split = boundary[faces] & ~fixed[faces].all(axis=1)[:, None]
+    edge = np.flatnonzero(boundary)
     corner_node = faces.copy()
     corner_node[split] = n + np.searchsorted(edge, faces[split])
     return corner_node, edge

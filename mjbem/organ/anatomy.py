@@ -32,11 +32,11 @@ from typing import Callable
 import numpy as np
 
 from mjbem.organ.folder import quality_dict as _quality_dict
-from mjbem.surfaces.held import fixed_vertices
 from mjbem.organ.folder import sizes_table, write_model_folder
 from mjbem.organ.loader import FORMAT_VERSION, MODELS_DIR
 from mjbem.organ.material import PRESETS
 from mjbem.surfaces import build as _surfaces
+from mjbem.surfaces.held import fixed_vertices
 
 __all__ = ["ORGANS", "OrganSpec", "synthetic_volume", "liver_field", "kidney_field", "build", "main"]
 

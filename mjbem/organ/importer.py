@@ -28,10 +28,9 @@ Held region
     ``mjbem.models.load(DIR, coarse_vertices=n)`` recomputes it at any resolution.
 
     ``--held-rule RULE``: a geometric rule, JSON text or a ``.json`` file, in the format of
-    :func:`mjbem.surfaces.held.held_points` (a region or a list of regions, their union: ``halfspace``,
-    ``ball``, ``slab``, ``box``, ``intersection`` of regions, ``all``, each optionally with a
-    ``normal`` cone), in the organ frame
-    above (metres). Stored as ``fixed.rule``, as for the shipped models; the coarse mesh then
+    :func:`mjbem.surfaces.held.held_points` (a region or a list of regions, their union:
+    ``halfspace``, ``ball``, ``slab``, ``box``, ``intersection`` of regions, ``all``, each
+    optionally with a ``normal`` cone), in the organ frame above (metres). Stored as ``fixed.rule``, as for the shipped models; the coarse mesh then
     conforms to the region's boundary (:func:`mjbem.surfaces.conform.conforming_mesh`, so the BEM
     carries the clamp edge's singular reaction, :mod:`mjbem.bem.clamp`), with about
     ``--coarse-vertices`` vertices (within 8 %). A label-held region stays vertex-held: its edge
@@ -425,8 +424,8 @@ def _parser() -> argparse.ArgumentParser:
     held.add_argument("--held-rule", metavar="RULE",
                       help="hold where a geometric rule selects: JSON text or a .json file "
                            "(mjbem.surfaces.held.held_points: the union of halfspace, ball, slab, box, "
-                           "intersection or all regions, optional normal cone), organ frame: x left, y superior, z anterior, m, origin at the centre of "
-                           "the organ's bounding box")
+                           "intersection or all regions, optional normal cone), organ frame: x left, "
+                           "y superior, z anterior, m, origin at the centre of the organ's bounding box")
     parser.add_argument("--out", required=True, metavar="DIR", help="the model folder to write")
     parser.add_argument("--coarse-vertices", type=int, default=DEFAULT_COARSE_VERTICES, metavar="N",
                         help=f"vertices of the physics mesh (default {DEFAULT_COARSE_VERTICES})")

@@ -11,8 +11,8 @@ problem, defined here and nowhere else:
   that the rule selects. The coarse BEM meshes (:meth:`OrganPatchProblem.coarse_surface`) are by
   default *conforming* (:mod:`mjbem.surfaces.conform`): their edges follow the region's boundary on the
   fine surface, and the vertices on it or inside (by the fine surface's normals, as the FEM
-  decides its held nodes) are held; ``conforming=False`` gives the model's plain mesh, held
-  where the rule selects its vertices with the mesh's own normals;
+  decides its held nodes) are held, as ``mjbem.models.load`` builds them; ``conforming=False``
+  gives a plain remesh, held where the rule selects its vertices with the mesh's own normals;
 * load: the traction ``t(y) = p0 exp(-(|y - c| / w)^2) d`` on the free surface: a Gaussian patch
   of width ``w`` centred on the surface point ``c`` nearest the organ's ``load_target``, with a
   unit direction ``d = -0.8 n_c + 0.6 s`` (``n_c`` the outward normal at ``c``, ``s`` a fixed unit

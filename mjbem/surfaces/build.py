@@ -40,7 +40,7 @@ import trimesh
 
 from mjbem import checks
 from mjbem.surfaces.interp import DEFAULT_NEIGHBOURS, DEFAULT_SUPPORT
-from mjbem.surfaces.meshcheck import check_surface, signed_volume
+from mjbem.surfaces.meshcheck import check_surface, held_boundary, signed_volume
 from mjbem.surfaces.particles import ParticleSurface, check_density, particles_and_maps, sample_particles
 from mjbem.surfaces.projector import Projector
 from mjbem.surfaces.quality import MeshQuality, face_normals, mesh_quality, vertex_normals
@@ -386,12 +386,7 @@ def _assemble(vertices, faces, coarse_vertices, particle_density, match_volume, 
         # it) and leaves those on the held region's boundary where they are, on it
         along = Projector(vertices, faces).project(cv)[1]
         along /= np.linalg.norm(along, axis=1, keepdims=True)
-        held_face = fixed[cf].all(axis=1)
-        boundary = np.zeros(len(cv), dtype=bool)
-        boundary[cf[held_face].ravel()] = True
-        on_free = np.zeros(len(cv), dtype=bool)
-        on_free[cf[~held_face].ravel()] = True
-        along[boundary & on_free] = 0.0
+        along[held_boundary(cf, fixed)] = 0.0
     if match_volume:
         cv = _match_volume(cv, cf, signed_volume(vertices, faces), along)
     cv, cf = check_surface(cv, cf)

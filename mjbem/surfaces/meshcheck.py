@@ -29,6 +29,7 @@ __all__ = [
     "check_surface",
     "check_material",
     "check_fixed",
+    "held_boundary",
     "signed_volume",
     "organ_surface_arrays",
 ]
@@ -106,6 +107,31 @@ def as_points(name: str, array, shape_tail: tuple[int, ...] = (3,)) -> np.ndarra
             f"{_plural(bad.size, 'row')} of {arr.shape[0]}; first rows {_listed(bad)}"
         )
     return arr
+
+
+def held_boundary(faces, fixed) -> np.ndarray:
+    """The vertices on the held region's edge: held vertices on both a held face (its three
+    vertices held) and a face that is not held.
+
+    Parameters
+    ----------
+    faces : (f, 3) int
+    fixed : (n,) bool
+        Held vertices.
+
+    Returns
+    -------
+    (n,) bool
+        A held vertex without a held face (an isolated pin) is not on the edge.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    fixed = np.asarray(fixed, dtype=bool)
+    held_face = fixed[faces].all(axis=1)
+    on_held = np.zeros(len(fixed), dtype=bool)
+    on_held[faces[held_face].ravel()] = True
+    on_free = np.zeros(len(fixed), dtype=bool)
+    on_free[faces[~held_face].ravel()] = True
+    return fixed & on_held & on_free
 
 
 def check_fixed(fixed, n: int) -> np.ndarray:
