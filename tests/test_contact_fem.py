@@ -114,33 +114,47 @@ def liver_rows():
     return fem_rows()
 
 
-def _liver_ratios(rows, deepest: bool):
-    """mjbem's force over the contact FEM's per site and radius, at the depths below 3 mm
-    (``deepest`` False) or at 3 mm only."""
-    out = {}
-    for site, R, _, depths, forces, fem in rows:
-        depths = np.asarray(depths)
-        keep = depths >= 0.003 if deepest else depths < 0.003
-        if keep.any():
-            out[site, R] = np.asarray(forces)[keep] / fem[keep]
-    return out
+def _liver_ratios(rows):
+    """mjbem's force over the contact FEM's per site and radius, at every depth."""
+    return {(site, R): np.asarray(forces) / fem for site, R, _, depths, forces, fem in rows}
 
 
 @pytest.mark.slow
 def test_liver_press_within_ten_percent_of_the_contact_fem(liver_rows):
     # Issue 11's target: the physical contact at the default resolution within 10 % of the
-    # contact FEM for both radii, both sites, every depth (the same sphere pose on the fine
-    # surface, pushed along its inward normal). Measured: -4.0 % to +6.0 % to 2 mm.
-    ratios = _liver_ratios(liver_rows, deepest=False)
+    # contact FEM for both radii, both sites, every depth to 3 mm (the same sphere pose on the
+    # fine surface, pushed along its inward normal). Measured on the shipped mesh: -3.9 % to
+    # +3.9 %. The 10 mm sphere 3 mm deep at the dome was 14 % high until the rows under the
+    # apex's patch stopped pressing patches of their own (mjbem.plugin.patch.covered_rows).
+    ratios = _liver_ratios(liver_rows)
     assert len(ratios) == 4
     for key, ratio in ratios.items():
         assert np.all(np.abs(ratio - 1.0) < 0.10), (key, ratio)
 
 
+#: The resolutions of the convergence check: conforming meshes rebuilt from the liver's volume.
+RESOLUTIONS = (600, 1200, 2400)
+
+
+@pytest.fixture(scope="module")
+def liver_rows_over_resolutions():
+    from mjbem.bench.contact import fem_rows
+
+    return {n: fem_rows(coarse_vertices=n) for n in RESOLUTIONS}
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="a 10 mm sphere 3 mm deep at the dome (a 5.5 mm patch, "
-                   "most of its force on one row) is 14 % above the contact FEM (the border 8.6 %); "
-                   "the same press is 1.6 % above on the flat block")
-def test_liver_deep_wide_press_within_ten_percent_of_the_contact_fem(liver_rows):
-    for key, ratio in _liver_ratios(liver_rows, deepest=True).items():
-        assert np.all(np.abs(ratio - 1.0) < 0.10), (key, ratio)
+def test_liver_press_converges_over_resolutions(liver_rows_over_resolutions):
+    """Issue 11's convergence target on the liver: the same presses (both sites, both radii,
+    every depth) on conforming meshes of 600 / 1200 / 2400 coarse vertices, each within 10 %
+    of the contact FEM and within 5 % of their mean over the three (measured: 0.948-1.049 of
+    the FEM; at most 3.0 % from the mean, the 10 mm sphere 3 mm deep at the dome, whose
+    600 / 1200 / 2400 forces are 1.000 / 0.983 / 0.948 of the FEM). Before the apex was seated
+    on the fine surface and the rows under its patch left out, the 1181-vertex mesh was 1.28
+    of the FEM there and the 601-vertex one 0.74 at the border."""
+    ratios = {n: _liver_ratios(rows) for n, rows in liver_rows_over_resolutions.items()}
+    for key in ratios[RESOLUTIONS[0]]:
+        stack = np.array([ratios[n][key] for n in RESOLUTIONS])
+        assert np.all(np.abs(stack - 1.0) < 0.10), (key, stack)
+        mean = stack.mean(axis=0)
+        assert np.all(np.abs(stack / mean - 1.0) < 0.05), (key, stack)

@@ -51,13 +51,11 @@ def press(organ, R, depths):
 
 
 SPHERES = [0.0025, 0.005, 0.01, 0.02]
-#: nu = 0.3 with the 20 mm sphere at 3 mm (contact radius 7.7 mm over points about 5 mm apart):
-#: 1.24-1.31 of the corrected law (the complementarity solve keeps two points under one wide
-#: patch whose shares lift their neighbours); nu >= 0.45 is within 3 % there. Open (issue 11).
-_WIDE_COMPRESSIBLE = pytest.mark.xfail(strict=True, reason="nu = 0.3 under a 7.7 mm patch over "
-                                       "5 mm spaced points: 1.24-1.31 (issue 11, open)")
-POISSON = [pytest.param(R, nu, marks=_WIDE_COMPRESSIBLE) if (R, nu) == (0.02, 0.3) else (R, nu)
-           for nu in (0.3, 0.45, 0.4999) for R in SPHERES]
+#: nu = 0.3 with the 20 mm sphere at 3 mm (contact radius 7.7 mm over points about 5 mm apart)
+#: was 1.24-1.31 of the corrected law while the rows under the apex's patch pressed patches of
+#: their own; since those rows are the apex's (mjbem.plugin.patch.covered_rows) it is in the
+#: 8 % band with the rest.
+POISSON = [(R, nu) for nu in (0.3, 0.45, 0.4999) for R in SPHERES]
 
 
 @pytest.mark.parametrize("R", SPHERES)

@@ -116,12 +116,14 @@ def test_steady_press_past_the_tips_equator_grows_smoothly(liver):
     the curved patch's apex row (mjbem.plugin.patch_kernels.apexes) took a line through the
     tip's centre that pointed out of the organ once the dented surface lay below that centre:
     a negative depth, a 27 mm patch, and the force alternated 5 / 27 N every step from 4 mm
-    deep (on a 1000-vertex mesh it then fell to 0 N). Left: while the tip's equator passes the
-    surface (1.5-2.5 N, six steps) a contact point changes between the tip and the shaft, and
-    the force saw-tooths by up to 0.25 N (15 %) before it grows smoothly again. Asserted on every
-    step after the first contact: the force never falls by more than 20 % of itself plus
-    0.05 N, never jumps by more than 1.5 N (measured at most 0.6 N), and ends above 10 N (14.5 N
-    measured)."""
+    deep (on a 1000-vertex mesh it then fell to 0 N). Then, while the tip's equator passed the
+    surface (1.5-2.5 N, six steps), contact points changed between the tip and the shaft and
+    the force saw-toothed by up to 0.25 N (15 %); now the apex is the body's deepest curved
+    geom's (the tool is the union of tip and shaft) and its line runs through the core on
+    either side of the dented surface: the force grows by 0.06-0.28 N a step all the way.
+    Asserted on every step after the first contact: the force never falls (by more than
+    1e-3 N), never jumps by more than 0.5 N (measured at most 0.28 N), and ends above 10 N
+    (13.0 N measured)."""
     model, data, plugin = liver
     _reset(plugin)
     probe, top = _probe_over_liver(plugin)
@@ -136,18 +138,19 @@ def test_steady_press_past_the_tips_equator_grows_smoothly(liver):
     first = int(np.argmax(forces > 0))
     steps = np.diff(forces[first:])
     assert forces[first:].min() > 0.0, "contact lost during the press"
-    assert np.all(steps > -(0.2 * forces[first:-1] + 0.05)), np.round(forces[first:], 3)
-    assert steps.max() < 1.5, np.round(forces[first:], 3)
+    assert np.all(steps > -1e-3), np.round(forces[first:], 3)
+    assert steps.max() < 0.5, np.round(forces[first:], 3)
     assert forces[-1] > 10.0, forces[-1]
 
 
 def test_probe_teleported_10_cm_deep_is_flagged_and_bounded(liver):
     """A 10 cm jump into the liver asks for five times the small-deformation range
     (MAX_INDENTATION, 2 cm): a warning, the flag (coupling and plugin), and a finite force near
-    that of a press to the range (280 N without the cap, against 37 N at 1.8 cm). Capped at
-    the range, the indentation is at most 1 / 0.9 of the in-range press's; the shaft, which
-    crosses the surface too, adds a few touched points: 1.5 / 0.9 of the in-range force bounds
-    it (44 N measured)."""
+    that of a press to the range (280 N without the cap, against 16 N at 1.8 cm). Capped at
+    the range, the indentation is at most 1 / 0.9 of the in-range press's (the curved patch's
+    apex row too, whose depth through the tip's centre is capped like the detector's); the
+    shaft, which crosses the surface too, adds a few touched points: 1.5 / 0.9 of the in-range
+    force bounds it (20 N measured; 46 N while the apex row's depth was not capped)."""
     model, data, plugin = liver
     _reset(plugin)
     coupling = plugin.organs["liver"].coupling

@@ -102,8 +102,9 @@ def between_rows(resolutions=(600, 2400), R=0.01, depths=(0.0005, 0.001, 0.003),
     return rows
 
 
-def fem_rows():
-    """Per site and radius: the depths (m), the mjbem forces and the contact FEM's (N)."""
+def fem_rows(coarse_vertices=None):
+    """Per site and radius: the depths (m), the mjbem forces and the contact FEM's (N); on the
+    liver's shipped mesh, or rebuilt at ``coarse_vertices`` (conforming to its held region)."""
     from mjbem.models import MODELS_DIR
     from mjbem.reference import contact as ref
     from mjbem.reference import contact_fem as cf
@@ -119,8 +120,9 @@ def fem_rows():
                 raise ValueError(f"the stored contact FEM pressed {site} elsewhere than "
                                  "contact_fem.liver_sites() does: rerun "
                                  "python -m mjbem.reference.contact_fem --write")
+            keys = "" if coarse_vertices is None else f"; coarse_vertices={int(coarse_vertices)}"
             forces, _ = ref.press_sphere(MODELS_DIR / "liver", R, case["depths"], site=point,
-                                         direction=direction, steps=80, hold=20)
+                                         direction=direction, steps=80, hold=20, organ_keys=keys)
             rows.append((site, R, case["level"], case["depths"], forces, np.asarray(case["forces"])))
     return rows
 
@@ -161,5 +163,12 @@ def main(args) -> int:
         cells = "  ".join(f"d {d * 1e3:g} mm {f:.3f} / {g:.3f} ({f / g:.2f})"
                           for d, f, g in zip(depths, F, fem))
         print(f"  {site:6s} R {R * 1e3:4g} mm (level {level}): {cells}")
+    if not quick:
+        print("\nthe same presses on meshes rebuilt at each resolution (conforming to the held "
+              "region): mjbem / FEM per depth")
+        for n in RESOLUTIONS:
+            for site, R, level, depths, F, fem in fem_rows(coarse_vertices=n):
+                cells = " / ".join(f"{f / g:.3f}" for f, g in zip(F, fem))
+                print(f"  {n:5d} vertices  {site:6s} R {R * 1e3:4g} mm: {cells}")
     print(f"\n({time.perf_counter() - start:.0f} s)")
     return 0

@@ -80,7 +80,7 @@ from mjbem.plugin.geometry import SUPPORTED_GEOMS, check_contact_geom, line_inte
 from mjbem.plugin.grasp import Grasping
 from mjbem.plugin.instruments import Instrument
 from mjbem.plugin.interface import CoupledOrgan
-from mjbem.plugin.points import ContactPoints
+from mjbem.plugin.points import ContactPoints, surface_patches
 from mjbem.plugin.solver import ContactSolution, solve_contacts
 from mjbem.plugin.wrenches import BodyWrenches, implicit_forces
 
@@ -270,6 +270,10 @@ class OrganCoupling:
                                                                   0.25 * edge_max)
         self.contact = _check_contact(contact, organ)
         self.C = self._contact_compliance()
+        if self._patch is not None:   # where a curved tool's patch is centred (_seat_apexes)
+            surface = fine if fine is not None else surfaces.coarse
+            self._surface_near = surface_patches(self.points.rest, surface.vertices, surface.faces,
+                                                 0.75 * self._patch.edge)
 
         import mujoco
 
@@ -502,9 +506,9 @@ class OrganCoupling:
         else:
             u_c, u_g = self._external_displacement(cand), self._external_displacement(gp)
         frozen = mdir                        # the detector keeps the points' own lines
-        apexes = None
+        apexes = apex_rows = None
         if self._patch is not None and len(cand):
-            req, mdir, apexes = self._seat_apexes(cand, req, cgeom, mdir)
+            req, mdir, apexes, apex_rows = self._seat_apexes(cand, req, cgeom, mdir)
         point, e, rhs, uni, owners, G, dynamic, warm = solve_kernels.assemble(
             cand, req, cgeom, mdir, u_c, gp, gbody, gtarget, u_g, pts.rest, self._geom_body,
             self.wrenches.body_dofs, self.detector.direction_geom, self._broadphase_targets(),
@@ -517,7 +521,7 @@ class OrganCoupling:
                 z, Kd, iters, active = solve_contacts(A, rhs, uni, G if dynamic else None, warm=warm)
             else:
                 z, Kd, iters, active = self._solve_patch(point, e, rhs, uni, G if dynamic else None,
-                                                         warm, cgeom, apexes)
+                                                         warm, cgeom, apexes, apex_rows)
             if dynamic:
                 K = Kd
             ac = active[: len(cand)]
@@ -665,14 +669,18 @@ class OrganCoupling:
         0.98-0.99); its load stays on its point's face corners, the detector keeps the point's
         own line (:func:`mjbem.plugin.patch_kernels.apexes`). Returns ``req``, ``mdir``
         (copies) and the rows' rest positions (None when no row moved)."""
-        req, mdir, rest, moved = patch_kernels.apexes(
+        req, mdir, rest, rows = patch_kernels.apexes(
             cand, req, cgeom, mdir, self.point_targets(cand), self._geom_kind, self._geom_size,
             self.detector.geom_positions(), self.detector.geom_frames(), self._body_slot,
-            self.points.rest,
-            self._surface_normals, self._patch.curvature, self._patch.weights, self._patch.edge)
-        return req, mdir, (rest if moved else None)
+            self.points.rest, self._surface_normals, *self._surface_near,
+            self._patch.weights, self._patch.edge, MAX_INDENTATION)
+        if not (rows >= 0).any():
+            return req, mdir, None, None
+        apex_of_slot = np.full(len(self._geoms), -1, dtype=np.int64)
+        apex_of_slot[: len(rows)] = rows
+        return req, mdir, rest, apex_of_slot
 
-    def _solve_patch(self, point, e, rhs, uni, G, warm, cgeom, apexes=None):
+    def _solve_patch(self, point, e, rhs, uni, G, warm, cgeom, apexes=None, apex_rows=None):
         """``contact="patch"``: the contact solve on the coarse operator plus the sub-element
         correction of the instruments' patches (:mod:`mjbem.plugin.patch`), iterated within
         the step because a curved tool's patch grows with its force: solve, update the
@@ -682,7 +690,10 @@ class OrganCoupling:
         :data:`~mjbem.plugin.patch.MAX_ITERATIONS`), or, when every patch was in contact at the
         last step, until the radii change by less than :data:`~mjbem.plugin.patch.LAG_RTOL`
         (the fixed point then converges over the steps). Grasped (bilateral) rows keep the
-        coarse operator. Returns what :func:`solve_contacts` returns (iterations summed)."""
+        coarse operator. The rows inside a curved patch's Hertz disc (within
+        :data:`~mjbem.plugin.patch.COVERED` radii of its apex row, ``apex_rows`` per body slot)
+        are its apex's (:func:`~mjbem.plugin.patch.covered_rows`): left out of the solve.
+        Returns what :func:`solve_contacts` returns (iterations summed)."""
         A0 = self._constraint_matrix(point, e)
         nc = len(cgeom)
         if nc == 0:                          # only grasped rows: the coarse operator
@@ -726,10 +737,16 @@ class OrganCoupling:
                                                                   pressed[group]), a)
             a = np.maximum(a, self._patch.min_radius)
         history = np.zeros((3, 2 * len(self._geoms)))
+        owner, reach = patch.covered_rows(apexes, apex_rows, self._body_slot[cgeom], kind)
+        free = rhs
         iters = 0
         for k in range(patch.MAX_ITERATIONS):
             A = self._patch.corrected(A0, kind, a, self._patch_pairs)
-            z, K, it, active = solve_contacts(A, rhs, uni, G, warm=warm)
+            if owner is not None:            # covered rows never press (the apex's patch does)
+                covered = reach < patch.COVERED * a[np.maximum(owner, 0)]
+                free = rhs.copy()
+                free[:nc][covered] = -1.0      # m: a displacement no press asks
+            z, K, it, active = solve_contacts(A, free, uni, G, warm=warm)
             iters += it
             warm = active
             # the patches' radii from their forces (a curved tool's patch: one Hertz patch,

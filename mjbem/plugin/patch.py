@@ -66,13 +66,15 @@ Patch radius
   :data:`LAG_RTOL` (one solve a step while a press moves; the fixed point converges over the
   steps).
   With ``patch_j(0) = 3 / (4 a)`` a point alone obeys Hertz's law ``F = 4/3 E* sqrt(R)
-  d^1.5`` on top of the body's smooth compliance. Every point of the geom carries a share of
-  one Hertz patch of the tool's size, centred on itself: when a wide patch covers several
-  points, their shares add up to (nearly) one Hertz distribution. Each point's own force
-  instead (small patches on the outer points) made the outer points too stiff: +4 to +7 %
-  on the block whenever a patch covered several points, and a 7 % spread over resolutions,
-  against under 2.5 % and 0.5 % with the geom's force. (A geom touching the organ in two
-  separate places shares one radius: not yet split into connected patches.)
+  d^1.5`` on top of the body's smooth compliance. The patch is centred on the tool's apex
+  (where its core is nearest the organ's fine surface, :func:`mjbem.plugin.patch_kernels.apexes`):
+  one row carries the Hertz distribution of the whole patch, and the rows under it (within
+  :data:`COVERED` radii, :func:`covered_rows`) are left out of the solve, since on a
+  half-space that distribution already puts them on the tool's surface. Rows further out
+  carry their share with a patch of the tool's size centred on themselves (each point's own
+  force instead, small patches on the outer points, made them too stiff: +4 to +7 % on the
+  block). (A geom touching the organ in two separate places shares one radius: not yet split
+  into connected patches.)
 - flat tools: Boussinesq's rigid punch with the geom's footprint (a cylinder pressing with
   its end: its radius; a box: the equal-area disc of its face across the push; the smallest
   face instead made a jaw pressing with its 20 x 4 mm side 0.56 of the rectangle's force)
@@ -106,7 +108,7 @@ from mjbem.constants import TINY
 __all__ = ["PatchCorrection", "static_laws", "contact_laws", "ORIENTED", "END_ON_ANGLE",
            "hat_table", "cached_hat_table", "CUTOFF", "TAPER_START", "MAX_ITERATIONS",
            "FORCE_RTOL", "LAG_RTOL", "MIN_RADIUS_FRACTION", "CURVED", "FLAT", "point_curvature",
-           "MAX_CONFORMITY"]
+           "MAX_CONFORMITY", "covered_rows", "COVERED"]
 
 #: The correction is exactly zero beyond this many coarse edge lengths.
 CUTOFF = 2.5
@@ -124,6 +126,9 @@ FORCE_RTOL = 1.0e-4
 LAG_RTOL = 3.0e-3
 #: Patch radii are at least this fraction of the coarse edge length.
 MIN_RADIUS_FRACTION = 0.02
+#: A curved patch's other rows within this many patch radii of its apex row are the apex's
+#: (:func:`covered_rows`).
+COVERED = 1.5
 
 #: A concave organ surface (``H < 0``) raises a curved tool's effective radius at most this
 #: many times (a conforming contact is not Hertzian).
@@ -175,6 +180,47 @@ def point_curvature(vertices, faces, points):
     np.add.at(weight, f.ravel(), np.repeat(area, 3))
     ring = total / np.maximum(weight, TINY)
     return np.einsum("pk,pk->p", points.weights, ring[points.corners])
+
+
+def covered_rows(positions, apex_rows, slot, kind):
+    """The rows of a curved patch that its apex row's Hertz pressure covers.
+
+    The apex row (:func:`mjbem.plugin.patch_kernels.apexes`) carries one Hertz distribution
+    of the patch's radius ``a`` centred where the tool's core is nearest the organ: on a
+    half-space that is the exact answer, and the other rows under it already sit on the
+    tool's surface. Left in the solve, a row a few millimetres off the apex took a share of
+    the force with a patch of radius ``a`` centred on itself, which spreads the pressure wider
+    than the tool's and stiffens the press: 10 mm sphere at the liver's dome, 2-3 mm deep, on
+    remeshed surfaces of 1181-2349 vertices 1.11-1.29 of the contact FEM (0.98-0.99 without
+    those rows), and rows just outside the disc, where Hertz's gap opens as ``(r - a)^1.5``,
+    pressed for the smallest modelling error (hence :data:`COVERED` = 1.5 radii). Rows
+    further out keep their own patches: a second place the tool touches.
+
+    Parameters
+    ----------
+    positions : (c, 3) float or None
+        The rows' rest positions (m; the apex rows' seated), None when no row is an apex.
+    apex_rows : (s,) int or None
+        The apex row of each body slot (-1: none).
+    slot : (c,) int
+        The body slot of each row's geom.
+    kind : (c,) int
+        Each row's patch kind (:data:`CURVED`, :data:`FLAT`).
+
+    Returns
+    -------
+    owner : (c,) int or None
+        The apex row covering each row (-1: none); None when no row is an apex.
+    distance : (c,) float or None
+        Each row's distance to it (m); the caller leaves out those within :data:`COVERED`
+        patch radii.
+    """
+    if positions is None or apex_rows is None:
+        return None, None
+    owner = np.where(np.asarray(kind) == CURVED, np.asarray(apex_rows)[slot], -1)
+    owner[owner == np.arange(len(owner))] = -1
+    distance = np.linalg.norm(positions - positions[np.maximum(owner, 0)], axis=1)
+    return owner, np.where(owner >= 0, distance, np.inf)
 
 
 def contact_laws(kinds, sizes, mats, directions):

@@ -31,14 +31,16 @@ def _core(kind, size, pos, R, x0, x1, x2):
 
 @njit(cache=True)
 def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, body_slot, rest,
-           normals, curvature, weights, edge):
+           normals, ptr, index, triangles, weights, edge, max_depth):
     """The apex rows of the curved patches (:meth:`mjbem.plugin.coupling.OrganCoupling._seat_apexes`).
 
     Per body's curved patch (sphere, capsule, ellipsoid rows), the row whose point (now at
     ``targets``) lies nearest its geom's core across the surface normal there is moved to the
-    apex: rest ``rest[p] + across - H |across|^2 n / 2``, line through the core, depth from
-    :func:`mjbem.plugin.kernels.interval1`. Returns ``req``, ``mdir`` (copies), the rows' rest
-    positions ``(c, 3)`` and whether a row moved."""
+    apex: the point of the organ's surface near it (``ptr, index, triangles``,
+    :func:`mjbem.plugin.points.surface_patches`) nearest the core (:func:`_seat`), line through
+    the core, depth from :func:`mjbem.plugin.kernels.interval1`. Returns ``req``, ``mdir``
+    (copies; the apex's depth capped at ``max_depth``, the detector's small-deformation range),
+    the rows' rest positions ``(c, 3)`` and the apex row of each body slot (-1: none)."""
     c = cand.shape[0]
     req_out = req.copy()
     m_out = mdir.copy()
@@ -49,13 +51,79 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
     nb = 0
     for i in range(c):
         nb = max(nb, body_slot[cgeom[i]] + 1)
-    best = np.full(nb, -1)
-    best_off = np.full(nb, np.inf)
-    across = np.zeros((c, 3))
-    for i in range(c):
-        g = cgeom[i]
+    rows = np.full(nb, -1)
+    depth = np.full(nb, -np.inf)
+    for j in range(c):
+        g = cgeom[j]
         kind = geom_kind[g]
         if kind != _SPHERE and kind != _CAPSULE and kind != _ELLIPSOID:
+            continue
+        seen = False
+        for k in range(j):
+            if cgeom[k] == g:
+                seen = True
+        if seen:
+            continue
+        # geom g of body q: its row nearest its core across the surface normal, seated; the
+        # body's apex is the geom's whose apex lies deepest (the tool is the union of the
+        # body's curved geoms: a probe pushed past its tip's equator meets tip and shaft, and
+        # its points change geoms from step to step)
+        q = body_slot[g]
+        i = _nearest_row(g, q, kind, cand, cgeom, geom_kind, geom_size, gpos, gmat, body_slot,
+                         targets, normals)
+        if i < 0:
+            continue
+        p = cand[i]
+        if weights[p, 0] == 0.0 and weights[p, 1] == 0.0 and weights[p, 2] == 0.0:
+            continue                                   # held
+        x0, x1, x2 = _seat(kind, geom_size[g], gpos[g], gmat[g], rest[p], targets[i], ptr, index,
+                           triangles, p)
+        n0 = x0 + targets[i, 0] - rest[p, 0]
+        n1 = x1 + targets[i, 1] - rest[p, 1]
+        n2 = x2 + targets[i, 2] - rest[p, 2]
+        k0, k1, k2 = _core(kind, geom_size[g], gpos[g], gmat[g], n0, n1, n2)
+        m0, m1, m2 = k0 - n0, k1 - n1, k2 - n2
+        length = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+        if length > 1e-9 * edge:
+            m0, m1, m2 = m0 / length, m1 / length, m2 / length
+            if m0 * mdir[i, 0] + m1 * mdir[i, 1] + m2 * mdir[i, 2] < 0.0:
+                # the tissue is pushed past the core (the core inside the dented surface): the
+                # same line through it, pointing out of the organ
+                m0, m1, m2 = -m0, -m1, -m2
+        else:                 # the core on the dented surface: the row's own line
+            m0, m1, m2 = mdir[i, 0], mdir[i, 1], mdir[i, 2]
+        lo, hi = interval1(kind, geom_size[g], gpos[g], gmat[g], x0, x1, x2, m0, m1, m2)
+        if not (lo < 0.0 and -lo > depth[q]):
+            continue          # NaN (the line misses it), the tool not reached, or shallower
+        if rows[q] >= 0:      # a shallower geom's apex row goes back to its own line
+            r = rows[q]
+            req_out[r] = req[r]
+            m_out[r, 0], m_out[r, 1], m_out[r, 2] = mdir[r, 0], mdir[r, 1], mdir[r, 2]
+            positions[r, 0], positions[r, 1], positions[r, 2] = (rest[cand[r], 0],
+                                                                 rest[cand[r], 1],
+                                                                 rest[cand[r], 2])
+        depth[q] = -lo
+        req_out[i] = min(-lo, max_depth)
+        m_out[i, 0], m_out[i, 1], m_out[i, 2] = m0, m1, m2
+        positions[i, 0], positions[i, 1], positions[i, 2] = x0, x1, x2
+        rows[q] = i
+    return req_out, m_out, positions, rows
+
+
+@njit(cache=True)
+def _nearest_row(g, q, kind, cand, cgeom, geom_kind, geom_size, gpos, gmat, body_slot, targets,
+                 normals):
+    """The curved row of body slot ``q`` whose point (now at ``targets``) lies nearest the
+    core of geom ``g`` across its surface normal (-1: none off the core's axis by more than
+    nothing)."""
+    best = -1
+    best_off = np.inf
+    for i in range(cand.shape[0]):
+        h = cgeom[i]
+        if body_slot[h] != q:
+            continue
+        kh = geom_kind[h]
+        if kh != _SPHERE and kh != _CAPSULE and kh != _ELLIPSOID:
             continue
         p = cand[i]
         k0, k1, k2 = _core(kind, geom_size[g], gpos[g], gmat[g], targets[i, 0], targets[i, 1],
@@ -63,45 +131,75 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
         w0, w1, w2 = k0 - targets[i, 0], k1 - targets[i, 1], k2 - targets[i, 2]
         wn = w0 * normals[p, 0] + w1 * normals[p, 1] + w2 * normals[p, 2]
         w0, w1, w2 = w0 - wn * normals[p, 0], w1 - wn * normals[p, 1], w2 - wn * normals[p, 2]
-        across[i, 0], across[i, 1], across[i, 2] = w0, w1, w2
         off = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-        q = body_slot[g]
-        if off < best_off[q]:
-            best_off[q] = off
-            best[q] = i
-    moved = False
-    for q in range(nb):
-        i = best[q]
-        if i < 0 or best_off[q] <= 1e-9 * edge:
-            continue
-        p = cand[i]
-        if weights[p, 0] == 0.0 and weights[p, 1] == 0.0 and weights[p, 2] == 0.0:
-            continue                                   # held
-        g = cgeom[i]
-        kind = geom_kind[g]
-        drop = 0.5 * curvature[p] * best_off[q] * best_off[q]
-        x0 = rest[p, 0] + across[i, 0] - drop * normals[p, 0]
-        x1 = rest[p, 1] + across[i, 1] - drop * normals[p, 1]
-        x2 = rest[p, 2] + across[i, 2] - drop * normals[p, 2]
-        n0 = x0 + targets[i, 0] - rest[p, 0]
-        n1 = x1 + targets[i, 1] - rest[p, 1]
-        n2 = x2 + targets[i, 2] - rest[p, 2]
-        k0, k1, k2 = _core(kind, geom_size[g], gpos[g], gmat[g], n0, n1, n2)
-        m0, m1, m2 = k0 - n0, k1 - n1, k2 - n2
-        length = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-        if not length > 0.0:
-            continue
-        m0, m1, m2 = m0 / length, m1 / length, m2 / length
-        if m0 * mdir[i, 0] + m1 * mdir[i, 1] + m2 * mdir[i, 2] <= 0.0:
-            continue          # the tissue under the tool is pushed past its core: no apex above
-        lo, hi = interval1(kind, geom_size[g], gpos[g], gmat[g], x0, x1, x2, m0, m1, m2)
-        if not lo < 0.0:
-            continue          # NaN (the line misses it), or the tool not reached along it
-        req_out[i] = -lo
-        m_out[i, 0], m_out[i, 1], m_out[i, 2] = m0, m1, m2
-        positions[i, 0], positions[i, 1], positions[i, 2] = x0, x1, x2
-        moved = True
-    return req_out, m_out, positions, moved
+        if off < best_off:
+            best_off = off
+            best = i
+    return best
+
+
+@njit(cache=True)
+def _closest_on_triangle(p0, p1, p2, t):
+    """The point of triangle ``t (3, 3)`` nearest ``p`` (Ericson's regions)."""
+    ab0, ab1, ab2 = t[1, 0] - t[0, 0], t[1, 1] - t[0, 1], t[1, 2] - t[0, 2]
+    ac0, ac1, ac2 = t[2, 0] - t[0, 0], t[2, 1] - t[0, 1], t[2, 2] - t[0, 2]
+    ap0, ap1, ap2 = p0 - t[0, 0], p1 - t[0, 1], p2 - t[0, 2]
+    d1 = ab0 * ap0 + ab1 * ap1 + ab2 * ap2
+    d2 = ac0 * ap0 + ac1 * ap1 + ac2 * ap2
+    if d1 <= 0.0 and d2 <= 0.0:
+        return t[0, 0], t[0, 1], t[0, 2]
+    bp0, bp1, bp2 = p0 - t[1, 0], p1 - t[1, 1], p2 - t[1, 2]
+    d3 = ab0 * bp0 + ab1 * bp1 + ab2 * bp2
+    d4 = ac0 * bp0 + ac1 * bp1 + ac2 * bp2
+    if d3 >= 0.0 and d4 <= d3:
+        return t[1, 0], t[1, 1], t[1, 2]
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        w = d1 / (d1 - d3)
+        return t[0, 0] + w * ab0, t[0, 1] + w * ab1, t[0, 2] + w * ab2
+    cp0, cp1, cp2 = p0 - t[2, 0], p1 - t[2, 1], p2 - t[2, 2]
+    d5 = ab0 * cp0 + ab1 * cp1 + ab2 * cp2
+    d6 = ac0 * cp0 + ac1 * cp1 + ac2 * cp2
+    if d6 >= 0.0 and d5 <= d6:
+        return t[2, 0], t[2, 1], t[2, 2]
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = d2 / (d2 - d6)
+        return t[0, 0] + w * ac0, t[0, 1] + w * ac1, t[0, 2] + w * ac2
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return (t[1, 0] + w * (t[2, 0] - t[1, 0]), t[1, 1] + w * (t[2, 1] - t[1, 1]),
+                t[1, 2] + w * (t[2, 2] - t[1, 2]))
+    den = 1.0 / (va + vb + vc)
+    v = vb * den
+    w = vc * den
+    return (t[0, 0] + ab0 * v + ac0 * w, t[0, 1] + ab1 * v + ac1 * w,
+            t[0, 2] + ab2 * v + ac2 * w)
+
+
+@njit(cache=True)
+def _seat(kind, size, pos, R, x, target, ptr, index, triangles, p):
+    """The point of the organ's surface near contact point ``p`` (its triangles
+    ``triangles[index[ptr[p]:ptr[p + 1]]]``, at rest) nearest a curved geom's core: the core
+    taken relative to the point (now at ``target``, at rest at ``x``), its nearest point
+    renewed for a capsule. Returns the rest position (``x`` when the point lists no
+    triangle)."""
+    d0, d1, d2 = target[0] - x[0], target[1] - x[1], target[2] - x[2]
+    y0, y1, y2 = x[0], x[1], x[2]
+    for outer in range(3):
+        k0, k1, k2 = _core(kind, size, pos, R, y0 + d0, y1 + d1, y2 + d2)
+        k0, k1, k2 = k0 - d0, k1 - d1, k2 - d2                  # the core, at rest
+        best = np.inf
+        for j in range(ptr[p], ptr[p + 1]):
+            c0, c1, c2 = _closest_on_triangle(k0, k1, k2, triangles[index[j]])
+            dist = (c0 - k0) ** 2 + (c1 - k1) ** 2 + (c2 - k2) ** 2
+            if dist < best:
+                best = dist
+                y0, y1, y2 = c0, c1, c2
+        if kind != _CAPSULE:
+            break
+    return y0, y1, y2
 
 
 @njit(cache=True)

@@ -4,6 +4,8 @@ Each point lies on a coarse face, with the face's corners and its barycentric we
 at a point is a nodal load on those corners, and the point's displacement is the blend of
 theirs. :meth:`ContactPoints.refined` (vertices, edge midpoints, face centroids) is what the
 coupling uses when the organ's first particles are its coarse vertices.
+:func:`surface_patches` lists the organ's true (fine) surface around each point, where a curved
+tool's patch is centred (:func:`mjbem.plugin.patch_kernels.apexes`).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["ContactPoints"]
+__all__ = ["ContactPoints", "surface_patches"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -107,3 +109,51 @@ class ContactPoints:
 
     def __len__(self) -> int:
         return len(self.rest)
+
+
+
+def surface_patches(rest, vertices, faces, radius: float):
+    """The faces of a surface near each point, as CSR lists of triangles.
+
+    A curved tool's Hertz patch is centred where the tool's core is nearest the organ's true
+    surface, up to about a third of a coarse edge from the nearest contact point
+    (:func:`mjbem.plugin.patch_kernels.apexes` finds that point on these triangles). Moving the
+    contact point across its normal and down by the mean curvature left the centre 0.03 mm
+    (1181 coarse vertices) to 0.11 mm (601) off the liver's fine surface at its thin border (the
+    surface tilted against the point's normal, curved unequally across and along the border),
+    11 % and 31 % of a 0.5 mm press's force against the contact FEM
+    (:mod:`mjbem.reference.contact_fem`); a quadratic fit of the fine surface over 12-48 of its
+    vertices still missed it by 0.01-0.2 mm (the segmentation's surface is not a quadric at the
+    millimetre scale, and the FEM presses that surface).
+
+    Parameters
+    ----------
+    rest : (p, 3) float
+        The points (m).
+    vertices : (m, 3) float
+    faces : (t, 3) int
+        The surface (the organ's fine surface).
+    radius : float
+        The faces within ``radius`` (m) of each point (and those whose centroid lies within
+        ``radius`` plus the largest face's circumradius: none missed).
+
+    Returns
+    -------
+    ptr : (p + 1,) int
+        Point ``i``'s triangles are ``triangles[index[ptr[i]:ptr[i + 1]]]``.
+    index : (k,) int
+    triangles : (t, 3, 3) float
+        The surface's triangles' corners (m).
+    """
+    from scipy.spatial import cKDTree
+
+    if not radius > 0:
+        raise ValueError(f"radius must be positive (m), got {radius!r}")
+    triangles = np.ascontiguousarray(np.asarray(vertices, dtype=float)[np.asarray(faces)])
+    centroids = triangles.mean(axis=1)
+    spread = float(np.linalg.norm(triangles - centroids[:, None, :], axis=2).max())
+    near = cKDTree(centroids).query_ball_point(np.asarray(rest, dtype=float), radius + spread)
+    counts = np.fromiter((len(x) for x in near), dtype=np.int64, count=len(near))
+    ptr = np.r_[0, np.cumsum(counts)].astype(np.int64)
+    index = np.fromiter((j for x in near for j in x), dtype=np.int64, count=int(ptr[-1]))
+    return ptr, index, triangles
