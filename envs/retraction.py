@@ -41,7 +41,7 @@ import dataclasses
 
 import numpy as np
 
-from mjbem.organ.sites import border_point, grasp_site
+from mjbem.organ.sites import border_point, fine_surface, grasp_site
 
 from .base import (JawInstrument, OrganEnv, OrganEnvOptions, SafetyReward, VelocityInstrument,
                    _positive, reward_weights)
@@ -144,6 +144,7 @@ class RetractionEnv(OrganEnv):
         self._liver_faces = liver_f
         self._liver_rest = liver_v.copy()
         self._liver_free = ~self.plugin.organs["liver"].organ.fixed
+        self._liver_fine = fine_surface(self.plugin, "liver")
         self._jaw_geoms = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, g)
                            for g in ("grasper_jaw_a", "grasper_jaw_b")]
         self._shapes = {}
@@ -233,14 +234,15 @@ class RetractionEnv(OrganEnv):
     # -- geometry --------------------------------------------------------------------------------
 
     def _border_point(self, target):
-        """The free liver vertex of least y (inferior border) within 1 cm of the target's x."""
-        return border_point(self._liver_rest, self._liver_free, target[0])
+        """The liver's free point of least y (inferior border) at the target's x, on its fine
+        surface (:func:`mjbem.organ.sites.border_point`)."""
+        return border_point(self._liver_rest, self._liver_free, target[0], self._liver_fine)
 
     def _grasp_site(self, target):
         """The border point for a target and the grasper's hinge position to grasp it
         (:func:`mjbem.organ.sites.grasp_site`, jaws fully open)."""
         gap = JawInstrument.gap_for(self.instruments[1], 1.0)
-        return grasp_site(self._liver_rest, self._liver_free, target[0], gap)
+        return grasp_site(self._liver_rest, self._liver_free, target[0], gap, self._liver_fine)
 
     def lift_needed(self, target=None) -> float:
         """Border lift (m) at which the elastic lift shape uncovers ``target`` (default: the

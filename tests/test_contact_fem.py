@@ -132,7 +132,8 @@ def test_liver_press_within_ten_percent_of_the_contact_fem(liver_rows):
         assert np.all(np.abs(ratio - 1.0) < 0.10), (key, ratio)
 
 
-#: The resolutions of the convergence check: conforming meshes rebuilt from the liver's volume.
+#: The resolutions of the convergence check: conforming meshes rebuilt from the liver's volume
+#: (600, 2400) and the shipped mesh (1200, its stored resolution).
 RESOLUTIONS = (600, 1200, 2400)
 
 
@@ -146,12 +147,13 @@ def liver_rows_over_resolutions():
 @pytest.mark.slow
 def test_liver_press_converges_over_resolutions(liver_rows_over_resolutions):
     """Issue 11's convergence target on the liver: the same presses (both sites, both radii,
-    every depth) on conforming meshes of 600 / 1200 / 2400 coarse vertices, each within 10 %
-    of the contact FEM and within 5 % of their mean over the three (measured: 0.948-1.049 of
-    the FEM; at most 3.0 % from the mean, the 10 mm sphere 3 mm deep at the dome, whose
-    600 / 1200 / 2400 forces are 1.000 / 0.983 / 0.948 of the FEM). Before the apex was seated
-    on the fine surface and the rows under its patch left out, the 1181-vertex mesh was 1.28
-    of the FEM there and the 601-vertex one 0.74 at the border."""
+    every depth) on meshes of 600 / 1200 / 2400 coarse vertices (600 and 2400 rebuilt
+    conforming to the held region, 1200 the shipped vertex-held one), each within 10 % of the
+    contact FEM and within 5 % of their mean over the three (measured: 0.948-1.049 of the FEM;
+    at most 2.8 % from the mean, the 10 mm sphere 3 mm deep at the dome: 1.000 / 0.969 / 0.948
+    of the FEM). Before the apex was seated on the fine surface and the rows under its patch
+    left out, a conforming mesh of 1181 vertices was 1.28 of the FEM there and the 601-vertex
+    one 0.74 at the border."""
     ratios = {n: _liver_ratios(rows) for n, rows in liver_rows_over_resolutions.items()}
     for key in ratios[RESOLUTIONS[0]]:
         stack = np.array([ratios[n][key] for n in RESOLUTIONS])

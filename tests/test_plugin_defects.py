@@ -119,11 +119,12 @@ def test_steady_press_past_the_tips_equator_grows_smoothly(liver):
     deep (on a 1000-vertex mesh it then fell to 0 N). Then, while the tip's equator passed the
     surface (1.5-2.5 N, six steps), contact points changed between the tip and the shaft and
     the force saw-toothed by up to 0.25 N (15 %); now the apex is the body's deepest curved
-    geom's (the tool is the union of tip and shaft) and its line runs through the core on
-    either side of the dented surface: the force grows by 0.06-0.28 N a step all the way.
-    Asserted on every step after the first contact: the force never falls (by more than
-    1e-3 N), never jumps by more than 0.5 N (measured at most 0.28 N), and ends above 10 N
-    (13.0 N measured)."""
+    geom's (the tip's while it reaches the organ, the shaft's only where it does not) and its
+    line runs through the core on either side of the dented surface: the force grows by
+    0.06-0.31 N a step all the way. Asserted on every step after the first contact: the force
+    never falls (by more than 1e-3 N), never jumps by more than 0.5 N (measured at most
+    0.31 N; on a conforming liver mesh of 1198 vertices the shaft's side, deep, made the
+    increments alternate between 0.15 and 0.7 N), and ends above 10 N (13.8 N measured)."""
     model, data, plugin = liver
     _reset(plugin)
     probe, top = _probe_over_liver(plugin)

@@ -164,8 +164,8 @@ def main(args) -> int:
                           for d, f, g in zip(depths, F, fem))
         print(f"  {site:6s} R {R * 1e3:4g} mm (level {level}): {cells}")
     if not quick:
-        print("\nthe same presses on meshes rebuilt at each resolution (conforming to the held "
-              "region): mjbem / FEM per depth")
+        print("\nthe same presses over resolutions (600 and 2400: rebuilt, conforming to the held "
+              "region; 1200: the shipped mesh): mjbem / FEM per depth")
         for n in RESOLUTIONS:
             for site, R, level, depths, F, fem in fem_rows(coarse_vertices=n):
                 cells = " / ".join(f"{f / g:.3f}" for f, g in zip(F, fem))

@@ -35,8 +35,9 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
     """The apex rows of the curved patches (:meth:`mjbem.plugin.coupling.OrganCoupling._seat_apexes`).
 
     Per body's curved patch (sphere, capsule, ellipsoid rows), the row whose point (now at
-    ``targets``) lies nearest its geom's core across the surface normal there is moved to the
-    apex: the point of the organ's surface near it (``ptr, index, triangles``,
+    ``targets``) lies nearest a curved geom's core across the surface normal there is moved to
+    the apex (of the body's geoms, the one whose apex lies deepest; a capsule only where no
+    sphere or ellipsoid of the body reaches the organ): the point of the organ's surface near it (``ptr, index, triangles``,
     :func:`mjbem.plugin.points.surface_patches`) nearest the core (:func:`_seat`), line through
     the core, depth from :func:`mjbem.plugin.kernels.interval1`. Returns ``req``, ``mdir``
     (copies; the apex's depth capped at ``max_depth``, the detector's small-deformation range),
@@ -53,22 +54,27 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
         nb = max(nb, body_slot[cgeom[i]] + 1)
     rows = np.full(nb, -1)
     depth = np.full(nb, -np.inf)
-    for j in range(c):
-        g = cgeom[j]
+    present = np.zeros(nb, dtype=np.bool_)
+    for i in range(c):
+        present[body_slot[cgeom[i]]] = True
+    for j in range(2 * geom_kind.shape[0]):
+        # every curved geom of a touching body, those with a point core (sphere, ellipsoid)
+        # first: a capsule's seat only where none of them reaches the organ
+        g = j % geom_kind.shape[0]
         kind = geom_kind[g]
+        first = j < geom_kind.shape[0]
         if kind != _SPHERE and kind != _CAPSULE and kind != _ELLIPSOID:
             continue
-        seen = False
-        for k in range(j):
-            if cgeom[k] == g:
-                seen = True
-        if seen:
+        if (kind == _CAPSULE) == first:
+            continue
+        q = body_slot[g]
+        if q >= nb or not present[q] or (not first and rows[q] >= 0):
             continue
         # geom g of body q: its row nearest its core across the surface normal, seated; the
         # body's apex is the geom's whose apex lies deepest (the tool is the union of the
         # body's curved geoms: a probe pushed past its tip's equator meets tip and shaft, and
-        # its points change geoms from step to step)
-        q = body_slot[g]
+        # its points change geoms from step to step; the shaft's axis, beside a point below
+        # the tip's centre, tilts its line)
         i = _nearest_row(g, q, kind, cand, cgeom, geom_kind, geom_size, gpos, gmat, body_slot,
                          targets, normals)
         if i < 0:
