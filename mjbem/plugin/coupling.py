@@ -662,13 +662,15 @@ class OrganCoupling:
         resolutions; now 0.98-0.99 everywhere, ``tests/test_patch_contact.py``). Per body's
         curved patch (spheres, capsules, ellipsoids), the row of the point nearest its geom's core
         axis (across the organ's surface normal at the point, :attr:`_surface_normals`) is
-        moved to the apex: its rest position shifted across that normal onto the core's axis
-        (and down by the organ's curvature), its line through the core and its depth along it
+        moved to the apex: its rest position onto the point of the organ's fine surface nearest
+        the core (:attr:`_surface_near`, :func:`~mjbem.plugin.points.surface_patches`), its line
+        through the core and its depth along it, capped at ``MAX_INDENTATION``
         (:func:`~mjbem.plugin.geometry.line_interval`; along the point's own frozen line
         instead the block's presses between points were 0.99-1.05 of the law, against
         0.98-0.99); its load stays on its point's face corners, the detector keeps the point's
         own line (:func:`mjbem.plugin.patch_kernels.apexes`). Returns ``req``, ``mdir``
-        (copies) and the rows' rest positions (None when no row moved)."""
+        (copies), the rows' rest positions and the apex row of each body slot (-1: none; both
+        None when no body has one)."""
         req, mdir, rest, rows = patch_kernels.apexes(
             cand, req, cgeom, mdir, self.point_targets(cand), self._geom_kind, self._geom_size,
             self.detector.geom_positions(), self.detector.geom_frames(), self._body_slot,

@@ -37,9 +37,9 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
     Per body's curved patch (sphere, capsule, ellipsoid rows), the row whose point (now at
     ``targets``) lies nearest a curved geom's core across the surface normal there is moved to
     the apex (of the body's geoms, the one whose apex lies deepest; a capsule only where no
-    sphere or ellipsoid of the body reaches the organ): the point of the organ's surface near it (``ptr, index, triangles``,
-    :func:`mjbem.plugin.points.surface_patches`) nearest the core (:func:`_seat`), line through
-    the core, depth from :func:`mjbem.plugin.kernels.interval1`. Returns ``req``, ``mdir``
+    sphere or ellipsoid of the body reaches the organ): the point of the organ's surface near
+    it (``ptr, index, triangles``, :func:`mjbem.plugin.points.surface_patches`) nearest the
+    core (:func:`_seat`), line through the core, depth from :func:`mjbem.plugin.kernels.interval1`. Returns ``req``, ``mdir``
     (copies; the apex's depth capped at ``max_depth``, the detector's small-deformation range),
     the rows' rest positions ``(c, 3)`` and the apex row of each body slot (-1: none)."""
     c = cand.shape[0]
@@ -120,8 +120,7 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
 def _nearest_row(g, q, kind, cand, cgeom, geom_kind, geom_size, gpos, gmat, body_slot, targets,
                  normals):
     """The curved row of body slot ``q`` whose point (now at ``targets``) lies nearest the
-    core of geom ``g`` across its surface normal (-1: none off the core's axis by more than
-    nothing)."""
+    core of geom ``g`` across its surface normal (-1: the body has no curved row)."""
     best = -1
     best_off = np.inf
     for i in range(cand.shape[0]):

@@ -111,7 +111,6 @@ class ContactPoints:
         return len(self.rest)
 
 
-
 def surface_patches(rest, vertices, faces, radius: float):
     """The faces of a surface near each point, as CSR lists of triangles.
 
