@@ -98,7 +98,7 @@ def _signatures() -> list:
         ("mjbem.plugin.patch_kernels", "corrected", (f8_2, f8_2, f8_2, f8_2, i8_1, f8_1)),  # 1.2
         ("mjbem.plugin.patch_kernels", "apexes",
          (i8_1, f8_1, i8_1, f8_2, f8_2, i8_1, f8_2, f8_2, f8_3, i8_1, f8_2, f8_2, i8_1, i8_1,
-          f8_3, f8_2, f8, f8)),
+          f8_3, f8_2, f8, f8, i8_1)),
         ("mjbem.plugin.solve_kernels", "capacitance",                                    # 1.1
          (unit, i8_1, i8_2, f8_2, i8_1, f8_2, f8, i8_1, i8_1, i8_1)),
         ("mjbem.organ.loads", "targets_kernel",                                          # 0.6

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from mjbem.compiling import CompileWatch
-from mjbem.organ.sites import grasp_site
+from mjbem.organ.sites import fine_surface, grasp_site
 
 __all__ = ["Script", "run_press_and_grasp"]
 
@@ -108,10 +108,12 @@ class Script:
 
     def grasp_position(self) -> np.ndarray:
         """Where the grasper's origin goes to grasp the liver's inferior border at the
-        grasper's x (:func:`grasp_site`), m, world."""
+        grasper's x (:func:`grasp_site` on the organ's fine surface, the same site on every
+        coarse mesh), m, world."""
         v = np.asarray(self.plugin.surface(self.organ))
         free = ~self.plugin.organs[self.organ].organ.fixed
-        return grasp_site(v, free, self.grasper_start[0], JAW_OPEN)[1]
+        return grasp_site(v, free, self.grasper_start[0], JAW_OPEN,
+                          fine_surface(self.plugin, self.organ))[1]
 
     def _to(self, phase, t):
         self.phase, self.phase_start = phase, t

@@ -99,6 +99,54 @@ def test_box_and_intersection_regions_are_their_definitions():
         held_points(x, n, box)
 
 
+def test_label_region_is_the_distance_to_the_label():
+    """A held label's region (:func:`mjbem.surfaces.held.label_rule`) on a grid with anisotropic
+    voxels, a rotated frame and an offset origin: for a label that fills a half-space of
+    voxels the distance to its voxel centres is linear across the plane, and the Gaussian
+    leaves a linear field as it is, so the level set is exactly ``(i - 8 - d) * mean spacing``
+    (to round-off, away from the grid's faces, where the Gaussian's border mode bends it): on
+    the voxel lines the distance to the voxel centres, trilinear between them; off the grid
+    nothing is held. Around a ball of voxels the region is within a quarter voxel of the raw
+    one (distance to the nearest voxel centre <= ``d``: bumpy at the voxel scale off the voxel
+    lines, which the trilinear field and the smoothing even out; measured held up to 1.15,
+    free from 0.79, for ``d`` = 1)."""
+    from mjbem.surfaces.held import label_rule, level_set, voxel_distance
+
+    shape, spacing = (24, 20, 22), np.array([2.0e-3, 1.5e-3, 1.8e-3])
+    t = 0.3
+    direction = np.array([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0], [0.0, 0.0, 1.0]])
+    origin = np.array([0.01, -0.02, 0.005])
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    half = ijk[..., 0] < 9                                  # voxels i <= 8
+    rule = label_rule(half, spacing, origin, direction, 1.5)
+    rng = np.random.default_rng(3)
+    inner = rng.uniform([9, 5, 5], [15, 15, 17], size=(500, 3))       # continuous indices
+    x = origin + (inner * spacing) @ direction.T
+    phi = level_set(x, np.zeros_like(x), rule)
+    expected = (inner[:, 0] - 8.0 - 1.5) * spacing.mean()
+    np.testing.assert_allclose(phi, expected, atol=1e-12)
+    # on voxel lines (integer j, k) that is the distance to the label's voxel centres itself
+    on_lines = np.c_[inner[:, 0], np.round(inner[:, 1:])]
+    y = origin + (on_lines * spacing) @ direction.T
+    np.testing.assert_allclose(voxel_distance(y, half, spacing, origin, direction), inner[:, 0] - 8.0,
+                               atol=1e-9)
+    outside = origin + (np.array([[-2.0, 10, 10], [10, 10, 30.0]]) * spacing) @ direction.T
+    assert not held_points(outside, np.zeros_like(outside), rule).any()
+    ball = np.linalg.norm((ijk - [12, 10, 11]) * spacing, axis=-1) < 0.008
+    rule = label_rule(ball, spacing, origin, direction, 1.0)
+    idx = rng.uniform([0, 0, 0], np.array(shape) - 1, size=(6000, 3))
+    idx = idx[np.linalg.norm((idx - [12, 10, 11]) * spacing, axis=1) > 0.008]   # outside the ball
+    pts = origin + (idx * spacing) @ direction.T
+    d = voxel_distance(pts, ball, spacing, origin, direction)
+    held = held_points(pts, np.zeros_like(pts), rule)
+    assert held.sum() > 50 and np.all(d[held] < 1.25) and np.all(d[~held] > 0.75), (
+        held.sum(), d[held].max(), d[~held].min())
+    with pytest.raises(ValueError, match="at least one voxel"):
+        label_rule(np.zeros(shape, bool), spacing, origin, direction, 1.0)
+    with pytest.raises(ValueError, match="distance_voxels"):
+        label_rule(ball, spacing, origin, direction, 0.0)
+
+
 def test_conforming_mesh_follows_the_cap(fine, coarse):
     fv, ff = fine
     # Graded as on the clamped benchmark: boundary edges 0.3 h0, growing by 1 per unit distance.

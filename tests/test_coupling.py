@@ -589,6 +589,33 @@ def test_grasp_jaw_holds_its_stop_and_opening_releases_at_once(dt):
     assert q() > stop, msg
 
 
+def test_a_grasp_taken_nearly_open_lets_go_when_commanded_fully_open():
+    """Jaws that took the tissue closer to their open end than GRASP_RELEASE_COMMAND (a thick
+    border between nearly open jaws: the main job's grasp at 0.5 ms took it 0.18 mm from the
+    end and held it for good) let go when the servo is commanded to the open end of its
+    original control range, or beyond it; short of that end, or with an unlimited control
+    range, the threshold alone decides."""
+    from types import SimpleNamespace
+
+    from mjbem.plugin.grasp import GRASP_RELEASE_COMMAND, _commanded_open
+
+    stop = 0.015 - 0.18e-3                                  # ctrl holding the jaw at capture
+    data = SimpleNamespace(ctrl=np.zeros(1))
+    for ctrl, limited, opens in ((0.015, True, True), (0.016, True, True),
+                                 (0.0149, True, False), (0.015, False, False),
+                                 (stop - 1e-3, True, False)):
+        data.ctrl[0] = ctrl
+        wanted = _commanded_open(data, (0, (0.0, 0.015), limited, stop, 1.0))
+        assert (wanted > 0.0) == opens, (ctrl, limited, wanted)
+        if opens:
+            assert wanted == pytest.approx(ctrl - stop)
+    # a closing slope of the other sign (the command grows as the jaw closes)
+    data.ctrl[0] = -0.015
+    assert _commanded_open(data, (0, (-0.015, 0.0), True, -stop, -1.0)) > 0.0
+    data.ctrl[0] = stop + 2 * GRASP_RELEASE_COMMAND - 0.015   # far from the open end
+    assert _commanded_open(data, (0, (0.0, 0.03), True, stop - 0.015, 1.0)) > 0.0
+
+
 #: Capture continuity: the organ's load across the step a grasp captures, against the step
 #: before. Holding the captured vertices where the contacts left them, with the same other
 #: loads, reproduces the contact forces that put them there (linear BEM, the jaws' load moves

@@ -80,8 +80,9 @@ def test_teleop_headless(monkeypatch):
     result = module["main"](["--quick"])
     assert result["forces"].shape == (120, 3)
     # The same scripted press, followed step by step: the 2.5 mm tip's depth into the organ's
-    # true (fine) surface (the servo overshoots the device's 0.3 mm to about 0.7 mm) and the
-    # force fed back. At the peak the force is Hertz's F = 4/3 E* sqrt(R) d^1.5 at that depth
+    # true (fine) surface (the servo overshoots the device's 0.3 mm, and the 2 mm circle then
+    # moves the tip over the sloping surface: at the seed-0 site, 24 degrees off level, the
+    # depth reaches 1.6 mm; under 0.8 R keeps it in Hertz's range) and the force fed back. At the peak the force is Hertz's F = 4/3 E* sqrt(R) d^1.5 at that depth
     # (the task's own E and nu), less the liver's compliance in series (a few per cent) and the
     # step's lag: between 0.7 and 1.05 of it. A force from the contact points' depth instead of
     # the tool's (0.032 N here before the apex row: 0.19 of it), the handle, the pressure mask's
@@ -106,7 +107,7 @@ def test_teleop_headless(monkeypatch):
     material = cp.organ.material
     E_star = material.young_modulus / (1.0 - material.poisson_ratio**2)
     hertz = 4.0 / 3.0 * E_star * np.sqrt(R) * max(depths[k], 0.0) ** 1.5
-    assert 0.2e-3 < depths[k] < 1.2e-3, depths[k]
+    assert 0.2e-3 < depths[k] < 0.8 * R, depths[k]
     assert 0.7 * hertz < forces[k] < 1.05 * hertz, (forces[k], hertz, depths[k])
 
 

@@ -161,25 +161,28 @@ def test_bem_on_the_kidney_against_the_quick_reference(kidney, quick_solutions):
     assert relative_l2(auto, pref, ~pfixed) < bound
 
 
-@pytest.mark.slow  # the kidney's FEM at level 2 for two nu, BEM builds up to 2459 vertices: ~3-4 min
-@pytest.mark.parametrize("nu", [0.3, 0.5])
-def test_shipped_kidney_converges_with_the_singular_clamp_edge(kidney, nu):
+@pytest.mark.slow  # an organ's FEM at level 2, BEM builds up to ~2470 vertices: ~2 min a case
+@pytest.mark.parametrize("organ, nu", [("kidney", 0.3), ("kidney", 0.5), ("liver", 0.5)])
+def test_shipped_organ_converges_with_the_singular_clamp_edge(organ, nu):
     """The shipped pipeline's conforming meshes (``models.load(..., coarse_vertices=n)``) against
     the default FEM level (within ~0.5 % of finer levels; module docstring of
     mjbem.reference.organ_patch). With the clamp edge's singular reaction (mjbem.bem.clamp, the
-    default on these meshes) measured 2.0 / 1.1 % (nu 0.3) and 2.0 / 1.4 % (0.5) at 1191 / 2459
-    vertices, about half what linear traction on the same meshes gives (4.1 / 2.8 % and
-    4.4 / 3.2 % on their unshifted versions). Asserted: the issue's targets (3 % at ~1200
-    vertices, 2 % at ~2500), the error falling with the edge at least as h^0.8 between them
-    (measured h^1.6 and h^1.0), and the linear basis at least 1.5x further off at 2459 vertices.
+    default on these meshes) measured on the kidney 2.0 / 1.1 % (nu 0.3) and 2.0 / 1.4 % (0.5)
+    at 1191 / 2459 vertices, about half what linear traction on the same meshes gives (4.1 /
+    2.8 % and 4.4 / 3.2 % on their unshifted versions); on the liver (its smooth held region)
+    2.6 / 1.8 % at 1189 / 2469 for nu 0.5, its largest over nu 0.3-0.5 (0.3: 2.1 / 1.1 %).
+    Asserted: the issue's targets (3 % at ~1200 vertices, 2 % at ~2500), the error falling with
+    the edge at least as h^0.8 between them (measured h^1.6 and h^1.0 on the kidney, h^1.0 on
+    the liver), and the linear basis at least 1.5x further off at ~2470 vertices.
     """
     from mjbem.bem.operator import Compliance
 
+    problem = fo.OrganPatchProblem(organ)
     errors, linear, spacing = [], [], []
     for n in (1200, 2500):
-        v, f, fixed = kidney.coarse_surface(n)
-        forces = kidney.nodal_forces(v, f, fixed)
-        reference = fo.reference_displacement(kidney, nu, v, 1.0)
+        v, f, fixed = problem.coarse_surface(n)
+        forces = problem.nodal_forces(v, f, fixed)
+        reference = fo.reference_displacement(problem, nu, v, 1.0)
         for mode, out in (("auto", errors), ("split", linear)):
             u = Compliance.build(v, f, fixed, 1.0, nu, held_edge=mode, cache=False).displacement(forces)
             out.append(relative_l2(u, reference, ~fixed))

@@ -47,8 +47,12 @@ FLOOR = 0.05
 SIGN_FLOOR = 0.05
 #: The phases of the main job's grasp in which the force must be smooth, and how many contact
 #: switches each may have (closing: the first touch; releasing, lowering: the tissue leaving
-#: the jaws at most once, then it may touch the lower jaw again as the organ recovers).
-SMOOTH_PHASES = {"close": 2, "lift": 0, "release": 1, "lower": 2}
+#: the jaws, touching them once more as the organ recovers, and leaving again: at 5 ms the
+#: released border leaves the jaws, and 20 ms later its recoil touches the opening jaw for
+#: three steps, 0.33 N at most, 0.41 of the one-step bound, against the held load's 3.4 N).
+SMOOTH_PHASES = {"close": 2, "lift": 0, "release": 3, "lower": 2}
+#: The phases whose force may cross zero once along its mean direction (check_smooth).
+ONE_CROSSING = ("lift", "release", "lower")
 #: Not asserted, reported (the printed table): the approach and the back off, where the jaws'
 #: outer faces (the box's tip and side faces) meet the tissue away from the grasp. A point
 #: pushed by a face near its edge keeps its line from the rest position (the small-deformation
@@ -122,7 +126,10 @@ def organ_stiffness(coupling, points) -> float:
     e3 = np.tile(np.eye(3), (len(points), 1))
     A = coupling.C.constraint_matrix(p3, e3, checked=False)
     S = np.tile(np.eye(3), (len(points), 1))
-    k = float(np.linalg.norm(S.T @ np.linalg.solve(A, S), 2))
+    # a pseudo-inverse: beside the held region a point whose face has one free corner moves as
+    # a fraction of that vertex, so its rows are those of the vertex's point scaled (seed 3 on
+    # the liver's smooth held region: 6 touched points, rank 15 of 18)
+    k = float(np.linalg.norm(S.T @ np.linalg.pinv(A, rcond=1e-10) @ S, 2))
     for i in range(len(points)):
         k = max(k, float(np.linalg.norm(np.linalg.inv(A[3 * i:3 * i + 3, 3 * i:3 * i + 3]), 2)))
     return k
@@ -282,9 +289,11 @@ def check_smooth(out, name, phases=SMOOTH_PHASES, bounded=None):
         # lifting turns the capture's squeeze (the tissue pushing the jaws apart) into a pull;
         # lowering the opened jaws after the release, the lower jaw leaves the tissue's
         # underside while the upper one comes down onto its top (measured at 10 ms: each
-        # jaw's force smooth, the net crossing zero in steps of 0.06 of the bound): one
-        # smooth crossing, bounded step by step like any other change; more is chatter
-        assert flips <= (1 if p in ("lift", "lower") else 0), \
+        # jaw's force smooth, the net crossing zero in steps of 0.06 of the bound); releasing,
+        # the recoil of the border that left the jaws touches them from the other side
+        # (SMOOTH_PHASES): one crossing, bounded step by step like any other change; more is
+        # chatter
+        assert flips <= (1 if p in ONE_CROSSING else 0), \
             f"{name}, {p}: the force changes sign\n{msg}"
     for p in (phases if bounded is None else bounded):
         if p in rep:
@@ -319,16 +328,10 @@ def test_scene_grasp_is_smooth(scene, dt):
     check_smooth(scene_grasp(scene, dt), f"{scene} dt {dt * 1e3:g} ms")
 
 
-#: Retraction seed 3: a close-phase drop that is the contact model's, not the grasp's (xfail).
-SEED_3_REASON = ("the scripted approach rams the jaw's tip face into the border front until 2 N "
-                 "(ScriptedRetraction.contact_force); closing the moving jaw slides that face's "
-                 "edge past the pushed point's line (the small-deformation contact, "
-                 "mjbem.plugin.detection) and the 2.19 N drop to 0 in one step is 5.3 of the "
-                 "bound (2.20 N before issue 13)")
-
-
-@pytest.mark.parametrize("seed", (0, pytest.param(3, marks=pytest.mark.xfail(strict=True,
-                                                                             reason=SEED_3_REASON))))
+#: Retraction seed 3 was a strict xfail until the liver's conforming mesh: the approach rammed
+#: the jaw's tip face into the border front to 2 N and closing slid that face's edge past the
+#: pushed point (a 2.19 N one-step drop); the border site is now read off the fine surface.
+@pytest.mark.parametrize("seed", (0, 3))
 def test_retraction_env_grasp_is_smooth(seed):
     """The Retraction env (5 ms MuJoCo steps, its scripted policy, the jaws then commanded open):
     the same measures on every MuJoCo step (the approach is reported, not asserted:
@@ -361,4 +364,4 @@ def test_main_job_trace_keeps_its_columns_and_press(tmp_path):
     assert np.allclose(F, res["grasper_force"], rtol=1e-5, atol=1e-9)
     rep = {p: (contact_switches(F[ph == p]), sign_flips(F[ph == p])) for p in SMOOTH_PHASES}
     for p, allowed in SMOOTH_PHASES.items():
-        assert rep[p][0] <= allowed and rep[p][1] == 0, rep
+        assert rep[p][0] <= allowed and rep[p][1] <= (1 if p in ONE_CROSSING else 0), rep

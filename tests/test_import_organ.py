@@ -113,8 +113,10 @@ def test_command_writes_a_model_folder(imported):
     for file in ("organ.json", "surfaces.npz", "volume.npz", "coarse.obj", "README.md"):
         assert (out / file).is_file(), file
     assert "my_blob: label 1 of organ_seg.nii.gz" in stdout
-    assert f"coarse {COARSE} vertices" in stdout and "held: the surface touching label 2" in stdout
     meta = json.loads((out / "organ.json").read_text())
+    n = meta["coarse"]["n_vertices"]          # conforming to the held region: within 8 %
+    assert abs(n - COARSE) <= 0.08 * COARSE, n
+    assert f"coarse {n} vertices" in stdout and "held: the surface touching label 2" in stdout
     assert meta["name"] == "my_blob"
     assert meta["material"] == {"young_modulus": 5e4, "poisson_ratio": 0.45, "density": 1000.0,
                                 "preset": "porcine_liver"}
@@ -126,7 +128,7 @@ def test_command_writes_a_model_folder(imported):
     readme = (out / "README.md").read_text()
     for text in ("# my_blob (imported)",
                  "python -m mjbem.models import organ_seg.nii.gz --label 1 --held-label 2",
-                 "| coarse mesh | 300 vertices", "coarse minimum angle", "## Held region",
+                 f"| coarse mesh | {n} vertices", "coarse minimum angle", "## Held region",
                  "the surface touching label 2", "E = 50 kPa, nu = 0.45, density = 1000 kg/m^3"):
         assert text in readme, text
 
@@ -138,14 +140,17 @@ def test_load_reads_it_with_the_held_region_next_to_the_support(imported, seg):
     assert model.name == "my_blob"
     assert model.material["young_modulus"] == 5e4
     cv = np.asarray(model.surfaces.coarse.vertices)
-    assert len(cv) == COARSE
+    assert len(cv) == model.meta["coarse"]["n_vertices"]
     held = model.fixed
     assert 0 < held.sum() < 0.5 * len(held)
     assert model.surfaces.fixed is held
     d = voxels_from(cv, labels, SUPPORT, model.meta)
-    assert d[held].max() <= 1.0 + 1e-9                   # held: within a voxel of the support
-    assert d[~held].min() > 1.0                          # free: not
+    # held: within a voxel of the support, up to the region's smoothing (measured 1.03: the
+    # boundary's vertices lie on the smoothed distance's level set); free: not
+    assert d[held].max() <= 1.1
+    assert d[~held].min() > 1.0
     assert (d < 0.75).sum() > 5
+    label_conforms(model, out)
     assert voxels_from(cv, labels, ORGAN, model.meta).max() < 1.5   # on the organ's boundary
     # the support is posterior (organ frame: z anterior): the held region is on the back
     assert cv[held, 2].max() < 0.0
@@ -158,18 +163,48 @@ def test_load_reads_it_with_the_held_region_next_to_the_support(imported, seg):
     assert fine_fixed.shape == (model.surfaces.fine.vertices.shape[0],) and fine_fixed.any()
 
 
+def label_conforms(model, out, on_curve=0.8):
+    """The coarse mesh conforms to the held label's region: the held region's boundary
+    vertices lie on the zero level set of the label's smoothed distance (``on_curve`` of them
+    within 1 micrometre; at 200 vertices on this 5 cm blob a few are held vertices the curve
+    passes beside, as for a rule: test_held_rule), the other held vertices inside it."""
+    from mjbem.organ.folder import read_volume_npz
+    from mjbem.surfaces.held import LABEL_SMOOTHING, label_rule, level_set
+    from mjbem.surfaces.meshcheck import held_boundary
+
+    fixed = model.meta["fixed"]
+    assert fixed["smoothing_voxels"] == LABEL_SMOOTHING and model.meta["coarse"]["conforming"]
+    vol = read_volume_npz(Path(out) / model.meta["files"]["volume"])
+    rule = label_rule(vol["held"], vol["spacing"], vol["origin"], vol["direction"],
+                      fixed["distance_voxels"], fixed["smoothing_voxels"])
+    v, f = np.asarray(model.surfaces.coarse.vertices), np.asarray(model.surfaces.coarse.faces)
+    phi = level_set(v, np.zeros_like(v), rule)
+    boundary = held_boundary(f, model.fixed)
+    assert boundary.sum() > 5
+    assert np.mean(np.abs(phi[boundary]) < 1e-6) > on_curve, np.sort(np.abs(phi[boundary]))
+    assert np.all(phi[model.fixed & ~boundary] < 0) and np.all(phi[~model.fixed] > 0)
+
+
 def test_other_resolution_recomputes_the_label_region(imported, seg):
     out, _ = imported
     _, labels = seg
     model = models.load(out, coarse_vertices=200)
     cv = np.asarray(model.surfaces.coarse.vertices)
-    assert len(cv) == 200
+    assert abs(len(cv) - 200) <= 0.08 * 200                # conforming: within 8 %
     held = model.fixed
     assert 0 < held.sum() < 0.5 * len(held)
     d = voxels_from(cv, labels, SUPPORT, model.meta)
-    assert d[held].max() <= 1.0 + 1e-9 and d[~held].min() > 1.0
-    with pytest.raises(ValueError, match="conform_held needs a geometric held rule"):
-        models.load(out, conform_held=True)
+    assert d[held].max() <= 1.1 and d[~held].min() > 1.0
+    label_conforms(model, out)
+    # vertex-held on request: the same region on a mesh that does not follow it
+    plain = models.load(out, coarse_vertices=200, conform_held=False)
+    assert len(plain.surfaces.coarse.vertices) == 200
+    from mjbem.surfaces.meshcheck import held_boundary
+
+    pv = np.asarray(plain.surfaces.coarse.vertices)
+    d = voxels_from(pv, labels, SUPPORT, plain.meta)
+    assert d[plain.fixed].max() <= 1.1 and d[~plain.fixed].min() > 0.9
+    assert held_boundary(np.asarray(plain.surfaces.coarse.faces), plain.fixed).sum() > 5
 
 
 def test_an_organ_from_it_presses_sensibly(imported):

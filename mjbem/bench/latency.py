@@ -245,7 +245,7 @@ class GraspCycle(_Cycle):
 
     def __init__(self, model, data, plugin, organ="liver"):
         super().__init__(model, data, plugin)
-        from mjbem.organ.sites import grasp_site
+        from mjbem.organ.sites import fine_surface, grasp_site
 
         self.mocap = int(model.body("grasper").mocapid[0])
         self.jaw = int(model.actuator("grasper_open").id)
@@ -253,7 +253,7 @@ class GraspCycle(_Cycle):
         self.start = data.mocap_pos[self.mocap].copy()
         v = np.asarray(plugin.surface(organ))
         free = ~np.asarray(plugin.organs[organ].organ.fixed)
-        self.site = grasp_site(v, free, self.start[0], JAW_OPEN)[1]
+        self.site = grasp_site(v, free, self.start[0], JAW_OPEN, fine_surface(plugin, organ))[1]
         path = self.site - self.start
         self.staging = self.site - GRASP_STAGING * path / np.linalg.norm(path)
         self.grasped_cycles = 0

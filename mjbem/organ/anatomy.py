@@ -189,12 +189,19 @@ _LIVER = OrganSpec(
     coarse_vertices=1200,
     small_coarse_vertices=300,
     material=_material("porcine_liver"),
+    # Each region cut by a plane (until 2026-12-25 by a normal cone, n . N > 0.3, whose boundary
+    # followed the fine surface's noisy normals: ragged at its scale, and the conforming BEM
+    # 2.7 / 3.4 % off the FEM at 2467 vertices, nu 0.3 / 0.45, against 1.1 / 0.7 % now); the
+    # planes were placed for about the same held area (measured on the fine surface: 1 % less).
     fixed_rule=[
-        {"kind": "ball", "centre": [-0.05, 0.035, -0.055], "radius": 0.05,
-         "normal": [0.0, 0.6, -0.8], "min_cos": 0.3,
+        {"kind": "intersection", "regions": [
+            {"kind": "ball", "centre": [-0.05, 0.035, -0.055], "radius": 0.05},
+            {"kind": "halfspace", "point": [0.0, 0.0302, -0.0403], "direction": [0.0, 0.6, -0.8]}],
          "name": "coronary ligaments / bare area (posterior-superior right lobe, against the diaphragm)"},
-        {"kind": "slab", "point": [0.01, 0.0, 0.0], "direction": [1.0, 0.0, 0.0], "half_width": 0.012,
-         "normal": [0.0, 0.7071, 0.7071], "min_cos": 0.3,
+        {"kind": "intersection", "regions": [
+            {"kind": "slab", "point": [0.01, 0.0, 0.0], "direction": [1.0, 0.0, 0.0],
+             "half_width": 0.012},
+            {"kind": "halfspace", "point": [0.0, 0.0166, 0.0166], "direction": [0.0, 0.7071, 0.7071]}],
          "name": "falciform ligament (superior-anterior surface between the lobes)"},
     ],
     fixed_description=(
@@ -212,11 +219,6 @@ _LIVER = OrganSpec(
         "a shallow renal impression is pressed into the right lobe's underside. Not modelled: "
         "gallbladder fossa, porta hepatis, fissures, caudate lobe detail, vessels."
     ),
-    # The stored liver mesh stays the vertex-held one for now: its contact is validated against
-    # the contact FEM on it (mjbem.reference.contact_fem), and on the conforming mesh of 1198
-    # vertices the 2.5 mm sphere at the dome read 1.16 of the FEM at 0.5 mm (0.98 here), a
-    # mesh dependence of the patch contact (issue 11) to resolve before the switch.
-    conforming=False,
 )
 
 _KIDNEY = OrganSpec(

@@ -22,19 +22,22 @@ Frame
 Held region
     ``--held-label H``: the part of the organ's surface that touches label ``H`` (a support, a
     ligament): surface points within ``--held-distance`` (default 1) voxel of a voxel centre of
-    ``H``, measured in voxel index space (one voxel along each axis, whatever its size).
-    ``organ.json`` stores ``fixed.kind = "label"``, ``fixed.label`` and
-    ``fixed.distance_voxels``, and ``volume.npz`` the label's voxels (``held_bits``), so that
-    ``mjbem.models.load(DIR, coarse_vertices=n)`` recomputes it at any resolution.
+    ``H``, measured in voxel index space (one voxel along each axis, whatever its size), that
+    distance smoothed by a Gaussian of :data:`~mjbem.surfaces.held.LABEL_SMOOTHING` voxel so
+    that the region's edge is one smooth curve (:func:`mjbem.surfaces.held.label_rule`; unsmoothed
+    it is a union of balls around the voxel centres, scalloped at the voxel scale).
+    ``organ.json`` stores ``fixed.kind = "label"``, ``fixed.label``, ``fixed.distance_voxels``
+    and ``fixed.smoothing_voxels``, and ``volume.npz`` the label's voxels (``held_bits``), so
+    that ``mjbem.models.load(DIR, coarse_vertices=n)`` recomputes it at any resolution.
 
     ``--held-rule RULE``: a geometric rule, JSON text or a ``.json`` file, in the format of
     :func:`mjbem.surfaces.held.held_points` (a region or a list of regions, their union:
     ``halfspace``, ``ball``, ``slab``, ``box``, ``intersection`` of regions, ``all``, each
-    optionally with a ``normal`` cone), in the organ frame above (metres). Stored as ``fixed.rule``, as for the shipped models; the coarse mesh then
-    conforms to the region's boundary (:func:`mjbem.surfaces.conform.conforming_mesh`, so the BEM
-    carries the clamp edge's singular reaction, :mod:`mjbem.bem.clamp`), with about
-    ``--coarse-vertices`` vertices (within 8 %). A label-held region stays vertex-held: its edge
-    is a voxel-scale level set, not yet one the mesh can follow smoothly.
+    optionally with a ``normal`` cone), in the organ frame above (metres). Stored as ``fixed.rule``, as for the shipped models.
+
+    Either way the coarse mesh conforms to the region's boundary
+    (:func:`mjbem.surfaces.conform.conforming_mesh`, so the BEM carries the clamp edge's singular
+    reaction, :mod:`mjbem.bem.clamp`), with about ``--coarse-vertices`` vertices (within 8 %).
 
 Material
     ``--young-modulus`` (Pa), ``--poisson-ratio``, ``--density`` (kg/m^3); unset values and the
@@ -62,7 +65,7 @@ from scipy.spatial import cKDTree
 
 from mjbem.organ.folder import FILES, quality_dict, sizes_table, write_model_folder
 from mjbem.organ.loader import FORMAT_VERSION, fixed_vertices
-from mjbem.surfaces.held import check_rule, held_near_label, rim_voxels, voxel_distance
+from mjbem.surfaces.held import LABEL_SMOOTHING, check_rule, label_rule, rim_voxels, voxel_distance
 from mjbem.organ.material import PRESETS, Material
 from mjbem.surfaces import from_volume, read_volume
 
@@ -250,27 +253,29 @@ def import_organ(segmentation, out_dir, *, label, held_label=None, held_rule=Non
     t_read = time.perf_counter() - start
 
     start = time.perf_counter()
+    # a held label's region is a rule too (its smoothed distance field): the coarse mesh
+    # conforms to either
+    region = rule if held_mask is None else label_rule(held_mask, spacing, origin, direction,
+                                                       held_distance, name=f"label {held_label}")
     surf = from_volume(mask, spacing, int(coarse_vertices), origin=origin, direction=direction,
-                       smooth=SMOOTHING, held=rule)
+                       smooth=SMOOTHING, held=region)
     t_surfaces = time.perf_counter() - start
     fv, ff = np.asarray(surf.fine.vertices), np.asarray(surf.fine.faces)
     cv, cf = np.asarray(surf.coarse.vertices), np.asarray(surf.coarse.faces)
     n = len(cv)
+    held = surf.fixed                     # the coarse mesh conforms to the region's boundary
+    fine_fixed = fixed_vertices(fv, ff, region)
     if held_label is not None:
-        d_fine = voxel_distance(fv, held_mask, spacing, origin, direction)
-        fine_fixed = d_fine <= held_distance
         if not fine_fixed.any():
+            d_fine = voxel_distance(fv, held_mask, spacing, origin, direction)
             raise ValueError(f"held label {held_label} touches nothing: its nearest voxel is "
                              f"{d_fine.min():.3g} voxels from the organ's surface (held distance "
                              f"{held_distance:g} voxel)")
-        held = held_near_label(cv, held_mask, spacing, origin, direction, held_distance)
         description = (f"the surface touching label {held_label} (within {held_distance:g} voxel of its "
-                       "voxel centres)")
+                       f"voxel centres, the distance smoothed over {LABEL_SMOOTHING:g} voxel)")
         fixed = {"kind": "label", "description": description, "label": held_label,
-                 "distance_voxels": held_distance}
+                 "distance_voxels": held_distance, "smoothing_voxels": LABEL_SMOOTHING}
     else:
-        held = surf.fixed                 # the coarse mesh conforms to the rule's boundary
-        fine_fixed = fixed_vertices(fv, ff, rule)
         description = "where the geometric rule `fixed.rule` holds"
         fixed = {"kind": "rule", "description": description, "rule": rule}
     hint = ("raise --coarse-vertices or --held-distance" if held_label is not None
@@ -309,7 +314,7 @@ def import_organ(segmentation, out_dir, *, label, held_label=None, held_rule=Non
         "extent_m": [round(float(e), 6) for e in np.ptp(fv, axis=0)],
         "voxel_spacing_m": [float(s) for s in spacing],
         "fine": {**quality_dict(surf.fine_quality), "smooth": SMOOTHING},
-        "coarse": {**quality_dict(surf.coarse_quality), "conforming": rule is not None},
+        "coarse": {**quality_dict(surf.coarse_quality), "conforming": True},
         "coarse_max_deviation_m": round(surf.max_deviation, 9),
         "fixed": fixed,
         "generator": command,
@@ -346,7 +351,8 @@ def _readme(meta: dict, out: Path) -> str:
                f"coarse vertices ({fixed['fine_count']} of {meta['fine']['n_vertices']} fine). `organ.json` "
                f"lists them (`fixed.vertices`); `volume.npz` keeps label {fixed['label']}'s voxels "
                "(`held_bits`), from which `mjbem.models.load(..., coarse_vertices=N)` recomputes the "
-               "region at other resolutions.")
+               "region at other resolutions. The coarse mesh's edges follow the region's boundary "
+               "(`mjbem.surfaces.conform.conforming_mesh`).")
         how = textwrap.fill(how, 96)
     else:
         rules = "\n".join(f"- `{json.dumps(r)}`" for r in fixed["rule"])
@@ -354,7 +360,8 @@ def _readme(meta: dict, out: Path) -> str:
             f"The organ is held {fixed['description']}: {fixed['count']} of {coarse['n_vertices']} coarse "
             f"vertices ({fixed['fine_count']} of {meta['fine']['n_vertices']} fine), listed in "
             "`organ.json` (`fixed.vertices`); the rule (organ frame, m; "
-            "`mjbem.surfaces.held.held_points`) is evaluated again at other resolutions:", 96)
+            "`mjbem.surfaces.held.held_points`) is evaluated again at other resolutions; the coarse "
+            "mesh's edges follow its boundary (`mjbem.surfaces.conform.conforming_mesh`):", 96)
         how += "\n\n" + rules
     return f"""# {meta['name']} (imported)
 

@@ -62,18 +62,20 @@ class OrganModel:
     material: dict
     meta: dict
 
-def _held(meta, surf, volume):
-    """The held coarse vertices of rebuilt surfaces: from the stored label's voxels for an
-    organ held by a label (``python -m mjbem.models import --held-label``), else from the rule."""
+def _held_rule(meta, volume):
+    """The held region as a rule: ``fixed.rule``, or for an organ held by a label (``python -m
+    mjbem.models import --held-label``) the rule of that label's stored voxels
+    (:func:`mjbem.surfaces.held.label_rule`); None for a bare vertex list."""
     fixed = meta["fixed"]
-    if fixed.get("kind") == "label":
-        from mjbem.surfaces.held import held_near_label
+    if fixed.get("kind") != "label":
+        return fixed.get("rule")
+    from mjbem.surfaces.held import LABEL_SMOOTHING, label_rule
 
-        if volume["held"] is None:
-            raise ValueError(f"{meta['name']}: held by label {fixed['label']} but volume.npz has no held_bits")
-        return held_near_label(surf.coarse.vertices, volume["held"], volume["spacing"], volume["origin"],
-                               volume["direction"], fixed["distance_voxels"])
-    return fixed_vertices(surf.coarse.vertices, surf.coarse.faces, fixed["rule"])
+    if volume is None or volume["held"] is None:
+        raise ValueError(f"{meta['name']}: held by label {fixed['label']} but volume.npz has no held_bits")
+    return label_rule(volume["held"], volume["spacing"], volume["origin"], volume["direction"],
+                      fixed["distance_voxels"], fixed.get("smoothing_voxels", LABEL_SMOOTHING),
+                      name=f"label {fixed['label']}")
 
 def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: float = 1.0,
          seed: int = 0, root=None, conform_held: bool | None = None) -> OrganModel:
@@ -98,10 +100,10 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
         (:func:`mjbem.surfaces.conform.conforming_mesh`: edges along the boundary, held = on it or
         inside; the BEM then carries the clamp edge's singular reaction, :mod:`mjbem.bem.clamp`).
         Default: the stored mesh as stored at the stored resolution; a rebuilt one conforms
-        for an organ held by a geometric rule (``fixed.rule``) and not for one held by a label
-        (vertex-held: the vertices within the label's distance). True: conforming at the
-        stored resolution too (rebuilt unless stored so); False: a plain mesh held where the
-        rule selects its vertices.
+        (to a geometric rule, ``fixed.rule``, or to a held label's smoothed distance,
+        :func:`mjbem.surfaces.held.label_rule`). True: conforming at the stored resolution too
+        (rebuilt unless stored so); False: a plain mesh held where the region selects its
+        vertices.
 
     Returns
     -------
@@ -115,16 +117,17 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
             f"no organ model at {folder}: build it with `python -m mjbem.models --out {folder.parent}`"
         )
     meta = json.loads((folder / "organ.json").read_text())
+    by_label = meta["fixed"].get("kind") == "label"
     rule = meta["fixed"].get("rule")
-    if conform_held and rule is None:
-        raise ValueError(f"conform_held needs a geometric held rule; {meta['name']} is held by "
+    if conform_held and rule is None and not by_label:
+        raise ValueError(f"conform_held needs a held rule or label; {meta['name']} is held by "
                          f"{meta['fixed'].get('kind', 'its vertex list')} (fixed.description: "
                          f"{meta['fixed'].get('description')!r})")
     stored = int(meta["coarse"]["n_vertices"])
     stored_conforms = bool(meta["coarse"].get("conforming", False))
     at_stored = coarse_vertices is None or int(coarse_vertices) == stored
     if conform_held is None:
-        conform = stored_conforms if at_stored else rule is not None
+        conform = stored_conforms if at_stored else (rule is not None or by_label)
     else:
         conform = bool(conform_held)
     if at_stored and conform == stored_conforms:
@@ -136,10 +139,11 @@ def load(name_or_dir, *, coarse_vertices: int | None = None, particle_density: f
         held[np.asarray(meta["fixed"]["vertices"], dtype=np.int64)] = True
     else:
         volume = read_volume_npz(folder / meta["files"]["volume"])
+        region = _held_rule(meta, volume)
         surf = from_volume(volume["mask"], volume["spacing"], int(coarse_vertices or stored),
                            origin=volume["origin"], direction=volume["direction"],
                            particle_density=particle_density, seed=seed,
-                           smooth=meta["fine"].get("smooth", "taubin"), held=rule if conform else None)
-        held = surf.fixed if conform else _held(meta, surf, volume)
+                           smooth=meta["fine"].get("smooth", "taubin"), held=region if conform else None)
+        held = surf.fixed if conform else fixed_vertices(surf.coarse.vertices, surf.coarse.faces, region)
     surf = dataclasses.replace(surf, fixed=held)
     return OrganModel(name=meta["name"], surfaces=surf, fixed=held, material=dict(meta["material"]), meta=meta)

@@ -273,7 +273,7 @@ class OrganCoupling:
         if self._patch is not None:   # where a curved tool's patch is centred (_seat_apexes)
             surface = fine if fine is not None else surfaces.coarse
             self._surface_near = surface_patches(self.points.rest, surface.vertices, surface.faces,
-                                                 0.75 * self._patch.edge)
+                                                 patch_kernels.SEAT_REACH * self._patch.edge)
 
         import mujoco
 
@@ -332,6 +332,7 @@ class OrganCoupling:
         self._patch_points = _EMPTY_INT                     # ... those with one
         self._patch_pairs = None                            # ... and its pairs behind the cached A
         self._patch_pairs_at = None                         # ... and the rows' positions behind them
+        self._apex_points = np.full(len(self._geoms), -1, dtype=np.int64)  # ... apex point per body slot
         self._grasp_masks = None                            # (gp, ginstr, geom mask, point mask)
         self.stats = {"candidates": 0, "active": 0, "grasped": 0, "iterations": 0,
                       "matrix_reused": False}
@@ -675,7 +676,9 @@ class OrganCoupling:
             cand, req, cgeom, mdir, self.point_targets(cand), self._geom_kind, self._geom_size,
             self.detector.geom_positions(), self.detector.geom_frames(), self._body_slot,
             self.points.rest, self._surface_normals, *self._surface_near,
-            self._patch.weights, self._patch.edge, MAX_INDENTATION)
+            self._patch.weights, self._patch.edge, MAX_INDENTATION, self._apex_points)
+        self._apex_points[:] = -1
+        self._apex_points[: len(rows)] = np.where(rows >= 0, cand[np.maximum(rows, 0)], -1)
         if not (rows >= 0).any():
             return req, mdir, None, None
         apex_of_slot = np.full(len(self._geoms), -1, dtype=np.int64)

@@ -172,8 +172,7 @@ class Grasping:
         kept = []
         for g in self.grasps:
             opened = self._opening(data, g.instrument) > g.opening + GRASP_RELEASE_OPENING
-            commanded = any((float(data.ctrl[a]) - c) * slope > GRASP_RELEASE_COMMAND
-                            for a, _, _, c, slope in g.ctrl_stops)
+            commanded = any(_commanded_open(data, stop) > 0.0 for stop in g.ctrl_stops)
             if not (opened or commanded):
                 kept.append(g)
             elif opened or solution is None:
@@ -193,14 +192,18 @@ class Grasping:
                 continue
             mine = self._mine_jaw[k][cgeom]
             squeezed = mine & (req + un > 0)
-            touched = set(body[squeezed].tolist())
+            # a jaw presses the tissue if one of its points is squeezed now or was in contact
+            # at the last step: which jaw's points the solve loads can change from step to step
+            # where a jaw spans few coarse points (a 4 mm jaw over 3 mm edges), so a squeeze
+            # now by one jaw and one step ago by the other is both jaws pressing the tissue
+            loaded = squeezed | (mine & np.isin(cand, warm))
+            touched = set(body[loaded].tolist())
             if not (ins.jaws[0] in touched and ins.jaws[1] in touched):
                 continue
             if not _servo_squeezes(model, data, ins):       # holding or opening: no grip
                 continue
             # the held vertices: those under the squeezed points and under every point the jaws
             # loaded at the last step, so that all of the jaws' load moves onto the grasp
-            loaded = squeezed | (mine & np.isin(cand, warm))
             verts = held_vertices(cand[loaded])
             if verts.size == 0:
                 continue
@@ -233,10 +236,10 @@ class Grasping:
             g = r.grasp
             p = max((self._opening(data, g.instrument) - g.opening) / GRASP_RELEASE_OPENING,
                     (float(data.time) - r.start) / GRASP_RELEASE_TIME)
-            for a, _, _, c, slope in g.ctrl_stops:
-                wanted = (float(data.ctrl[a]) - c) * slope          # joint travel commanded
-                if wanted > GRASP_RELEASE_COMMAND:
-                    j = int(model.actuator_trnid[a, 0])               # its stop: the range's low end
+            for stop in g.ctrl_stops:
+                wanted = _commanded_open(data, stop)                # joint travel commanded
+                if wanted > 0.0:
+                    j = int(model.actuator_trnid[stop[0], 0])       # its stop: the range's low end
                     travel = float(data.qpos[model.jnt_qposadr[j]]) - float(model.jnt_range[j, 0])
                     p = max(p, travel / (0.5 * wanted))
             r.share = min(r.share, max(0.0, 1.0 - p))
@@ -331,6 +334,22 @@ def _jaw_servos(model, data, ins):
             c = -(bias[0] + bias[1] * gear * q) / gain[0]
             out.append((j, q, a, c, -gain[0] / (bias[1] * gear)))
     return out
+
+
+def _commanded_open(data, ctrl_stop) -> float:
+    """The joint travel (m or rad) a jaw servo is commanded open of the stop set at capture
+    when that releases the grasp, else 0: beyond :data:`GRASP_RELEASE_COMMAND`, or at the open
+    end of its original control range (jaws that took tissue nearly fully open, closer than
+    :data:`GRASP_RELEASE_COMMAND` to that end, cannot be commanded further: fully open is
+    the command to let go). A grasp is never taken with the command there
+    (:func:`_servo_squeezes`)."""
+    a, (clo, chi), limited, c, slope = ctrl_stop
+    ctrl = float(data.ctrl[a])
+    wanted = (ctrl - c) * slope
+    if wanted > GRASP_RELEASE_COMMAND:
+        return wanted
+    at_open_end = limited and (ctrl >= chi if slope > 0 else ctrl <= clo)
+    return max(wanted, 0.0) if at_open_end and wanted > 0.0 else 0.0
 
 
 def _servo_squeezes(model, data, ins) -> bool:

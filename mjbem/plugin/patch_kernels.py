@@ -29,9 +29,23 @@ def _core(kind, size, pos, R, x0, x1, x2):
     return c0, c1, c2
 
 
+#: A body's apex row stays on the last step's point while that lies within this many coarse
+#: edges (across the surface normal) of the point nearest the core: where two points are about
+#: as near (a probe's shaft sunk through the surface, its axis along the normals) the apex
+#: otherwise alternated between them every step, and with it the seat (1.7 mm apart) and the
+#: force (0.15 / 0.7 N increments in a steady press 12 mm deep; 0.05 and 0.15 edges still let
+#: it switch, by 0.5 and 0.7 N, 0.3 not). The nearest point is within about 0.58 edges of the
+#: core; with 0.3 more the true seat stays among the kept point's near triangles
+#: (:data:`SEAT_REACH`).
+APEX_HYSTERESIS = 0.3
+#: The fine triangles a contact point's apex may be seated on: those within this many coarse
+#: edges of the point (:func:`mjbem.plugin.points.surface_patches`; 0.75 before the hysteresis).
+SEAT_REACH = 0.9
+
+
 @njit(cache=True)
 def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, body_slot, rest,
-           normals, ptr, index, triangles, weights, edge, max_depth):
+           normals, ptr, index, triangles, weights, edge, max_depth, previous):
     """The apex rows of the curved patches (:meth:`mjbem.plugin.coupling.OrganCoupling._seat_apexes`).
 
     Per body's curved patch (sphere, capsule, ellipsoid rows), the row whose point (now at
@@ -39,7 +53,10 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
     the apex (of the body's geoms, the one whose apex lies deepest; a capsule only where no
     sphere or ellipsoid of the body reaches the organ): the point of the organ's surface near
     it (``ptr, index, triangles``, :func:`mjbem.plugin.points.surface_patches`) nearest the
-    core (:func:`_seat`), line through the core, depth from :func:`mjbem.plugin.kernels.interval1`. Returns ``req``, ``mdir``
+    core (:func:`_seat`), line through the core, depth from :func:`mjbem.plugin.kernels.interval1`.
+    ``previous`` (body slots,) holds each body's apex point of the last step (-1: none): it
+    stays the apex row while it lies within :data:`APEX_HYSTERESIS` edges of the nearest
+    (:func:`_nearest_row`). Returns ``req``, ``mdir``
     (copies; the apex's depth capped at ``max_depth``, the detector's small-deformation range),
     the rows' rest positions ``(c, 3)`` and the apex row of each body slot (-1: none)."""
     c = cand.shape[0]
@@ -76,7 +93,8 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
         # its points change geoms from step to step; the shaft's axis, beside a point below
         # the tip's centre, tilts its line)
         i = _nearest_row(g, q, kind, cand, cgeom, geom_kind, geom_size, gpos, gmat, body_slot,
-                         targets, normals)
+                         targets, normals, previous[q] if q < previous.shape[0] else -1,
+                         APEX_HYSTERESIS * edge)
         if i < 0:
             continue
         p = cand[i]
@@ -118,11 +136,14 @@ def apexes(cand, req, cgeom, mdir, targets, geom_kind, geom_size, gpos, gmat, bo
 
 @njit(cache=True)
 def _nearest_row(g, q, kind, cand, cgeom, geom_kind, geom_size, gpos, gmat, body_slot, targets,
-                 normals):
+                 normals, previous, tolerance):
     """The curved row of body slot ``q`` whose point (now at ``targets``) lies nearest the
-    core of geom ``g`` across its surface normal (-1: the body has no curved row)."""
+    core of geom ``g`` across its surface normal (-1: the body has no curved row); the row of
+    point ``previous`` (the last step's apex) while it is within ``tolerance`` (m) of that."""
     best = -1
     best_off = np.inf
+    kept = -1
+    kept_off = np.inf
     for i in range(cand.shape[0]):
         h = cgeom[i]
         if body_slot[h] != q:
@@ -140,6 +161,10 @@ def _nearest_row(g, q, kind, cand, cgeom, geom_kind, geom_size, gpos, gmat, body
         if off < best_off:
             best_off = off
             best = i
+        if p == previous:
+            kept, kept_off = i, off
+    if kept >= 0 and kept_off <= best_off + tolerance:
+        return kept
     return best
 
 

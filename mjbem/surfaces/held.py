@@ -13,7 +13,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 __all__ = ["fixed_vertices", "held_points", "level_set", "voxel_distance", "held_near_label",
-           "rim_voxels", "REGION_KINDS", "check_rule"]
+           "label_rule", "rim_voxels", "REGION_KINDS", "check_rule", "LABEL_SMOOTHING"]
 
 
 def fixed_vertices(vertices, faces, rule) -> np.ndarray:
@@ -59,6 +59,10 @@ def held_points(points, normals, rule) -> np.ndarray:
           the box's axes (default x, y, z): ``|(x - centre) . a_i| < h_i`` for every axis;
         - ``"intersection"``: ``regions``, a list of regions (any kind, with their own normal
           conditions): the points in all of them;
+        - ``"grid"``: ``values`` (n0, n1, n2), a level set sampled at voxel centres (m),
+          ``origin``, ``spacing`` (3,) and ``direction`` (3, 3) or None of the grid (as
+          :func:`voxel_distance`): where its trilinear interpolation is negative (a held label's
+          region, :func:`label_rule`; points off the grid are not held);
         - ``"all"``: every point;
 
         and optionally ``normal`` (3,) with ``min_cos``: only points whose outward unit normal
@@ -133,7 +137,7 @@ def check_rule(rule) -> list:
 
 
 #: Region kinds of a held-region rule (:func:`held_points`).
-REGION_KINDS = ("ball", "slab", "halfspace", "box", "intersection", "all")
+REGION_KINDS = ("ball", "slab", "halfspace", "box", "intersection", "grid", "all")
 
 
 def _region_level_set(v, n, region, normal_scale):
@@ -158,6 +162,8 @@ def _region_level_set(v, n, region, normal_scale):
         if not parts:
             raise ValueError(f"an intersection needs a non-empty list of regions; got {region!r}")
         g = np.max([_region_level_set(v, n, part, normal_scale) for part in parts], axis=0)
+    elif kind == "grid":
+        g = _grid_level_set(v, region)
     elif kind == "all":
         g = np.full(len(v), -np.inf)
     else:
@@ -216,6 +222,74 @@ def voxel_distance(points, held_mask, spacing, origin, direction) -> np.ndarray:
     if len(rim) == 0:
         return np.full(len(ijk), np.inf)
     return cKDTree(rim.astype(float)).query(ijk)[0]
+
+
+#: Gaussian smoothing (voxels) of a held label's distance field in :func:`label_rule`: the
+#: distance to the label's voxel centres is a union of balls around them, scalloped at the
+#: voxel scale, which a Gaussian of half a voxel damps to 0.7 % (exp(-2 pi^2 sigma^2)). More
+#: erodes the thin wedge a support leaves along the organ (the tests' blob: 0.5 voxel moved
+#: 8 of its 492 held fine vertices, 0.7 voxel 17, 1 voxel 71).
+LABEL_SMOOTHING = 0.5
+
+
+def label_rule(held_mask, spacing, origin, direction, distance_voxels,
+               smoothing: float = LABEL_SMOOTHING, name: str = "held label") -> list:
+    """A held label's region as a rule with a smooth boundary (a ``"grid"`` region): where the
+    distance to the label's voxel centres (:func:`voxel_distance`'s, in voxels), smoothed by a
+    Gaussian of ``smoothing`` voxels, is below ``distance_voxels``. Unlike
+    :func:`held_near_label` (the same distance, unsmoothed, on the points themselves) its level
+    set is one smooth curve on an organ's surface, which a coarse mesh conforms to
+    (:func:`mjbem.surfaces.conform.conforming_mesh`, the singular clamp edge along it).
+
+    Parameters
+    ----------
+    held_mask : (n0, n1, n2) bool
+        The label's voxels.
+    spacing, origin, direction
+        The grid (:func:`voxel_distance`).
+    distance_voxels : float
+        Held distance (voxels, > 0).
+    smoothing : float
+        Gaussian sigma (voxels, >= 0).
+
+    Returns
+    -------
+    list of dict
+        A rule of one ``"grid"`` region (level set in m: voxels times the mean spacing).
+    """
+    mask = np.asarray(held_mask, dtype=bool)
+    if mask.ndim != 3 or not mask.any():
+        raise ValueError(f"held_mask must be a 3-d boolean grid with at least one voxel; got "
+                         f"shape {mask.shape} with {int(mask.sum())} voxels")
+    if not (np.isfinite(distance_voxels) and distance_voxels > 0):
+        raise ValueError(f"distance_voxels must be a positive number, got {distance_voxels}")
+    if not (np.isfinite(smoothing) and smoothing >= 0):
+        raise ValueError(f"smoothing must be a non-negative number (voxels), got {smoothing}")
+    # the distance to the label's voxel centres is signed distance to its voxel surface + 1/2
+    # outside (half a voxel from the centres); the signed one has no kink at the label's
+    # surface, so the Gaussian moves its level sets by the curvature alone (the unsigned one,
+    # smoothed, put the boundary 0.5 voxel nearer the label than the raw distance)
+    signed = np.where(mask, 0.5 - ndimage.distance_transform_edt(mask),
+                      ndimage.distance_transform_edt(~mask) - 0.5)
+    if smoothing > 0:
+        signed = ndimage.gaussian_filter(signed, float(smoothing), mode="nearest")
+    scale = float(np.mean(np.asarray(spacing, dtype=float)))
+    return [{"kind": "grid", "values": (signed + 0.5 - float(distance_voxels)) * scale,
+             "origin": np.asarray(origin, dtype=float), "spacing": np.asarray(spacing, dtype=float),
+             "direction": None if direction is None else np.asarray(direction, dtype=float),
+             "name": name}]
+
+
+def _grid_level_set(v, region) -> np.ndarray:
+    """A ``"grid"`` region's level set at points ``v`` (m): trilinear, +inf off the grid."""
+    values = np.asarray(region["values"], dtype=float)
+    if values.ndim != 3:
+        raise ValueError(f"a grid region's values must be a 3-d array; got shape {values.shape}")
+    ijk = _to_index(v, region["spacing"], region["origin"], region.get("direction"))
+    g = ndimage.map_coordinates(values, ijk.T, order=1, mode="nearest")
+    off = np.any((ijk < -0.5) | (ijk > np.asarray(values.shape) - 0.5), axis=1)
+    g[off] = np.inf
+    return g
 
 
 def held_near_label(points, held_mask, spacing, origin, direction, distance_voxels) -> np.ndarray:
