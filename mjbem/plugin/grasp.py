@@ -137,7 +137,9 @@ class Grasping:
 
     def update(self, model, data, contacts, warm, held_vertices, world_targets,
                solution=None) -> None:
-        """Release grasps whose jaws opened; capture tissue that both jaws of a grasper press.
+        """Release grasps whose jaws opened; capture tissue that both jaws of a grasper press
+        (a jaw presses where one of its points is squeezed now or was in contact at the last
+        step) while its servo squeezes.
 
         The vertices are held at their current targets, those under the squeezed points and
         under every point the jaws loaded at the last step: the targets are the BEM's answer
@@ -145,7 +147,8 @@ class Grasping:
         back the same nodal forces (no jump at the capture; the grip then changes with the
         grasper's motion only). A grasp ends when the jaws open :data:`GRASP_RELEASE_OPENING`
         beyond their capture distance, or when a jaw servo is commanded open of its stop by
-        :data:`GRASP_RELEASE_COMMAND` (the drive no longer squeezes): its load is then handed
+        :data:`GRASP_RELEASE_COMMAND` or to the open end of its control range (the drive no
+        longer squeezes; :func:`_commanded_open`): its load is then handed
         back as the jaws open (:class:`Release`, the module docstring); no grasp is taken while
         a servo is commanded open or the grasper is still letting go (no regrip while the jaws
         open).
