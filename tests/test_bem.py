@@ -72,13 +72,14 @@ def test_kelvin_convergence_order(shape, nu):
 @pytest.mark.slow  # BEM solves at 812 and 1212 vertices per nu
 @pytest.mark.parametrize("nu", POISSON_RATIOS)
 def test_kelvin_figures_on_organ(nu):
-    """The issue's figures on the non-convex organ-like body: below 3e-3 at ~800 vertices and
-    below 1.5e-3 at ~1200, for every nu up to and including 0.5 (measured 1.0-1.8e-3 and
-    0.7-1.2e-3)."""
+    """The issues' figures on the non-convex organ-like body: below 3e-3 at ~800 vertices and
+    below 1.2e-3 at ~1200 (issue 12's target; issue 2 asked 1.5e-3), for every nu up to and
+    including 0.5 (measured 2026-12-25: 0.94 / 1.26 / 1.54 / 1.65 / 1.68e-3 and 0.65 / 0.85 /
+    1.03 / 1.10 / 1.12e-3 for nu 0 / 0.3 / 0.45 / 0.49 / 0.5)."""
     _, err_800 = kelvin_error("organ", 9, nu)  # 812 vertices
     _, err_1200 = kelvin_error("organ", 11, nu)  # 1212 vertices
     assert err_800 < 3e-3, f"nu={nu}: error {err_800:.2e} at 812 vertices (goal 3e-3)"
-    assert err_1200 < 1.5e-3, f"nu={nu}: error {err_1200:.2e} at 1212 vertices (goal 1.5e-3)"
+    assert err_1200 < 1.2e-3, f"nu={nu}: error {err_1200:.2e} at 1212 vertices (goal 1.2e-3)"
 
 
 @pytest.mark.parametrize("nu", [pytest.param(0.3, marks=pytest.mark.slow), 0.5])
