@@ -352,7 +352,7 @@ def _commanded_open(data, ctrl_stop) -> float:
     if wanted > GRASP_RELEASE_COMMAND:
         return wanted
     at_open_end = limited and (ctrl >= chi if slope > 0 else ctrl <= clo)
-    return max(wanted, 0.0) if at_open_end and wanted > 0.0 else 0.0
+    return wanted if at_open_end and wanted > 0.0 else 0.0
 
 
 def _servo_squeezes(model, data, ins) -> bool:

@@ -12,8 +12,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-__all__ = ["fixed_vertices", "held_points", "level_set", "voxel_distance", "held_near_label",
-           "label_rule", "rim_voxels", "REGION_KINDS", "check_rule", "LABEL_SMOOTHING"]
+__all__ = ["fixed_vertices", "held_points", "level_set", "voxel_distance", "label_rule",
+           "rim_voxels", "REGION_KINDS", "check_rule", "LABEL_SMOOTHING"]
 
 
 def fixed_vertices(vertices, faces, rule) -> np.ndarray:
@@ -236,9 +236,9 @@ def label_rule(held_mask, spacing, origin, direction, distance_voxels,
                smoothing: float = LABEL_SMOOTHING, name: str = "held label") -> list:
     """A held label's region as a rule with a smooth boundary (a ``"grid"`` region): where the
     distance to the label's voxel centres (:func:`voxel_distance`'s, in voxels), smoothed by a
-    Gaussian of ``smoothing`` voxels, is below ``distance_voxels``. Unlike
-    :func:`held_near_label` (the same distance, unsmoothed, on the points themselves) its level
-    set is one smooth curve on an organ's surface, which a coarse mesh conforms to
+    Gaussian of ``smoothing`` voxels, is below ``distance_voxels``. Unlike that distance
+    unsmoothed (:func:`voxel_distance` against ``distance_voxels``) its level set is one smooth
+    curve on an organ's surface, which a coarse mesh conforms to
     (:func:`mjbem.surfaces.conform.conforming_mesh`, the singular clamp edge along it).
 
     Parameters
@@ -290,14 +290,3 @@ def _grid_level_set(v, region) -> np.ndarray:
     off = np.any((ijk < -0.5) | (ijk > np.asarray(values.shape) - 0.5), axis=1)
     g[off] = np.inf
     return g
-
-
-def held_near_label(points, held_mask, spacing, origin, direction, distance_voxels) -> np.ndarray:
-    """Surface points within ``distance_voxels`` voxels of a voxel centre of a label (the held
-    region of ``--held-label``; :func:`voxel_distance`).
-
-    Returns
-    -------
-    (m,) bool
-    """
-    return voxel_distance(points, held_mask, spacing, origin, direction) <= float(distance_voxels)
